@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hil.algorithms.base import Channel
-from hil.protocol import codec
+from hil.protocol import codec, reassembly
 from hil.protocol.busload import choose_layout
 
 from .drive import EmulatedDrive
@@ -114,7 +114,7 @@ class DriveNode:
                 return
             self._place(held_gap, held_values)  # the gap was real
             gap = (msg.seq - self.rx_batch) % codec.SEQ_MODULO
-        if gap > codec.SequenceTracker.MAX_GAP:  # duplicate, reordered or stale
+        if gap > reassembly.MAX_GAP:  # duplicate, reordered or stale
             counters.rejected += 1
         elif gap and e.lookahead > self.batch:
             self.held = (gap, values)
@@ -275,6 +275,7 @@ class DriveNode:
             self._handle(self.port.recv(min(due_compute - now, 0.01)))
             self._flush()
             return
+        self._handle(self.port.recv(0.0))  # behind (a stall on our side): take what has arrived first
         self.step(due=self.t0 + (k - self.s0) / fs)
         self._flush()
         if self._watchdog_tripped(now):

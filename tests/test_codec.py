@@ -25,7 +25,6 @@ from hil.protocol.codec import (
     InfoRequest,
     InjectionBatch,
     PesBatch,
-    SequenceTracker,
     StatusFlags,
     decode,
     encode,
@@ -292,25 +291,3 @@ def test_info_pages_reject_long_or_non_ascii_names():
             info_pages(DriveInfo(**(INFO.to_dict() | {"preset": name})), batch=5)
     pages = info_pages(DriveInfo(**(INFO.to_dict() | {"preset": "y" * 21, "rpm": 7199.6})), batch=40)
     assert pages[0].values == {"version": 1, "batch": 40, "sectors": 120, "rpm": 7200}
-
-
-def test_sequence_tracker_gaps_duplicates_and_reorders():
-    tracker = SequenceTracker()
-    # in order across the 4-bit wrap, a gap of 2, a duplicate, a stale batch, the largest accepted gap (8)
-    fed = [14, 15, 0, 3, 3, 1, 12, 10]  # 3 -> 1: gap (1 - 3 - 1) mod 16 = 13; 12 -> 10: 13
-    assert [tracker.feed(s) for s in fed] == [0, 0, 0, 2, None, None, 8, None]
-    assert (tracker.lost, tracker.duplicates, tracker.reordered) == (10, 1, 2)
-
-
-def test_sequence_tracker_largest_gap_and_resync():
-    tracker = SequenceTracker()
-    assert tracker.feed(0) == 0
-    assert tracker.feed(9) == 8  # gap 8: accepted, 8 batches lost
-    assert tracker.feed(3) is None  # gap (3 - 9 - 1) mod 16 = 9: stale, rejected
-    assert tracker.reordered == 1 and tracker.last == 9
-    assert tracker.feed(10) == 0  # back in order
-    # the stream jumped: gaps 9, 10, 11 after 10 -> three consecutive stale batches, resync on the third
-    assert [tracker.feed(s) for s in (4, 5, 6)] == [None, None, 0]
-    assert (tracker.resyncs, tracker.reordered, tracker.last) == (1, 3, 6) and tracker.feed(7) == 0
-    tracker.reset()
-    assert tracker.feed(11) == 0 and tracker.lost == 8

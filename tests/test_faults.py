@@ -69,10 +69,14 @@ def test_corrupted_pes_frames_are_rejected(reference_drive, kind):
     url, ref = reference_drive
     row = faults.link_row(url, kind, rate=0.02, revolutions=150, reference=ref)
     assert row["injected"] > 20 and row["placed"] + row["lost"] == row["span"]
-    assert 0 <= row["injected"] - row["detected"] <= 0.05 * LOOKAHEAD_BATCHES + 3
-    if kind == "corrupt_seq":  # a counter is checked against the next batch; two corruptions in a row may pass
-        assert row["misplaced"] <= 0.002 * row["placed"]
+    if kind == "corrupt_seq":
+        # a contradicted counter also costs the batches waiting behind it: 7.7 % more dropped than corrupted
+        # over 4e5 simulated batches at 2 % (tests/test_reassembly.py's stream); 15 % bounds it here
+        assert -0.15 * row["injected"] <= row["injected"] - row["detected"] <= 0.05 * LOOKAHEAD_BATCHES + 3
+        # two corrupted counters in a row that agree may pass: 6e-5 of batches, ~0.2 expected in 3600
+        assert row["misplaced"] <= 2
     else:
+        assert 0 <= row["injected"] - row["detected"] <= 0.05 * LOOKAHEAD_BATCHES + 3
         assert row["misplaced"] == 0 and sum(row["rejected"].values()) == row["detected"]
 
 

@@ -234,7 +234,7 @@ def link_row(url: str, kind: str, rate: float = 0.02, revolutions: int = 300, se
     placed, lost, span = c.pes_batches - start[0][0], c.pes_lost - start[0][1], \
         (loop.pes_received - start[0][2]) // b
     injected = px.counters[DOWN][kind]
-    detected = {"loss": c.pes_lost, "duplicate": c.pes_dropped, "reorder": c.pes_dropped,
+    detected = {"loss": c.pes_lost, "duplicate": c.pes_dropped, "reorder": c.pes_reordered,
                 "corrupt_seq": c.pes_dropped, "corrupt_length": link.counters.rejected.get("length", 0),
                 "corrupt_id": link.counters.rejected.get("unknown_id", 0), "stall": 0}[kind]
     return _row(f"pes_{kind}", direction=DOWN, rate=rate, injected=injected, detected=detected,

@@ -15,7 +15,7 @@ from firmware_sim.preset import load_preset
 from hil.algorithms.base import Channel, ZeroInjection
 from hil.protocol.busload import busload, choose_layout
 from hil.protocol.link import Link, bus_config, open_bus
-from hil.runtime.loop import CompensatorLoop
+from hil.runtime.loop import CompensatorLoop, LinkFault
 from hil.runtime.priority import raise_priority, restore_priority
 
 from .harness import drive_process
@@ -45,13 +45,19 @@ def _engaged_run(url: str, lookahead: int, revolutions: int | None, seconds: flo
             return (revolutions is not None and done[0] >= revolutions * n) or (
                 t_end is not None and time.perf_counter() >= t_end)
 
-        loop.run(on_pes, seconds=None if seconds is None else seconds + 5)
+        fault = None
+        try:
+            loop.run(on_pes, seconds=None if seconds is None else seconds + 5)
+        except LinkFault as exc:  # reported, not raised: the figures so far still say what happened
+            fault = str(exc)
+            _progress(f"link fault after {done[0] // n} revolutions: {fault}")
         wall = time.perf_counter() - t0
-        time.sleep(3 * n / loop.info.fs_hz)  # let the last DRIVE_STATUS arrive
-        loop.run(lambda k, p: True, seconds=1.0)
-        loop.disengage()
+        if fault is None:
+            time.sleep(3 * n / loop.info.fs_hz)  # let the last DRIVE_STATUS arrive
+            loop.run(lambda k, p: True, seconds=1.0)
+            loop.disengage()
         return {"samples": done[0], "wall_s": wall, "fs_hz": loop.info.fs_hz, "sectors": n,
-                "lookahead": loop.lookahead, **loop.counters.to_dict()}
+                "lookahead": loop.lookahead, "fault": fault, **loop.counters.to_dict()}
     finally:
         link.close()
 
@@ -80,10 +86,12 @@ def bench_link(preset: str = "graham2006", seconds: float = 60.0, revolutions: i
         "lockstep_speed_x_realtime": round(lock["samples"] / fs / lock["wall_s"], 2),
         "lockstep_lookahead_samples": lock["lookahead"],
         "lockstep_lost": lock["pes_lost"] + lock.get("drive_lost", 0),
+        "lockstep_fault": lock["fault"],
         "realtime_seconds": round(rt["wall_s"], 1),
         "realtime_on_time_fraction": round(1 - late / max(rt["samples"], 1), 6),
         "realtime_late_samples": late,
         "realtime_lost": rt["pes_lost"] + rt.get("drive_lost", 0),
+        "realtime_fault": rt["fault"],
         "lookahead_samples": rt["lookahead"],
         "realtime_scheduling": sched,
         "busload_pct": round(busload(fs, n, fd=fd)["busload_pct"], 2),

@@ -9,9 +9,10 @@ sides (DRIVE_STATUS and our own sequence tracking).
 
 PES batches are placed by their sequence counter, anchored at every DRIVE_SYNC
 (the sample index of the batch that follows it): lost batches are counted and
-skipped, duplicates and stale (reordered) batches dropped and counted. A batch
-after a gap waits for the next one, which tells a real gap from a corrupted
-counter; a stream misplaced all the same is put right by the next DRIVE_SYNC.
+skipped, duplicates and stale batches dropped and counted. A batch after a gap
+waits for the ones that follow it, which tell a real gap from a corrupted counter
+(:mod:`hil.protocol.reassembly`); a stream misplaced all the same is put right by
+the next DRIVE_SYNC.
 :class:`LinkFault` is raised for no PES for ``timeout_s``, a DRIVE_STATUS saying
 the drive is no longer engaged (its watchdog tripped, or it restarted), and any
 error of the bus (python-can ``CanError``, ``OSError``: a closed connection).
@@ -31,6 +32,7 @@ from hil.algorithms.base import Channel, Compensator, DriveInfo
 from hil.protocol import codec
 from hil.protocol.busload import choose_layout
 from hil.protocol.link import Link
+from hil.protocol.reassembly import Reassembler
 
 from .clock import Clock, MonotonicClock
 from .priority import tune_interpreter
@@ -57,7 +59,8 @@ def _link_errors() -> Iterator[None]:
 class LoopCounters:
     pes_batches: int = 0
     pes_lost: int = 0  # PES batches missing (sequence gaps)
-    pes_dropped: int = 0  # PES batches dropped: duplicates and stale (reordered) ones
+    pes_dropped: int = 0  # PES batches dropped: duplicates, stale ones, contradicted counters
+    pes_reordered: int = 0  # PES batches that came late (placed, or dropped if already passed)
     sent_batches: int = 0
     clamped: int = 0  # samples limited by the safety limits
     late: int = 0  # batches whose answer left later than the slack allows (our estimate)
@@ -65,6 +68,7 @@ class LoopCounters:
 
     def to_dict(self) -> dict:
         return {"pes_batches": self.pes_batches, "pes_lost": self.pes_lost, "pes_dropped": self.pes_dropped,
+                "pes_reordered": self.pes_reordered,
                 "sent_batches": self.sent_batches,
                 "clamped": self.clamped, "late": self.late, **self.drive_status}
 
@@ -111,11 +115,10 @@ class CompensatorLoop:
         self.channel: Channel | None = None
         self.ramp = Ramp(n)
         self.start = 0
-        self.pes_seq = codec.SequenceTracker()
+        self.pes_order: Reassembler[codec.PesBatch] = Reassembler()
         self.pes_next: int | None = None  # sample index of the next PES batch
         self.pes_received = 0  # end of the furthest PES batch placed
         self.status_sample = 0  # pes_next when the last DRIVE_STATUS arrived (the drive's heartbeat)
-        self._held: tuple[codec.PesBatch, int] | None = None  # batch after a gap, seq before it
         self.last_value = 0.0
         self.heartbeat_counter = 0
         self.next_heartbeat = 0
@@ -211,29 +214,13 @@ class CompensatorLoop:
             return self._place(f)
         return []
 
+    def _placed(self, placed: list[tuple[int, codec.PesBatch]]) -> list[tuple[int, np.ndarray]]:
+        self.counters.pes_dropped, self.counters.pes_reordered = self.pes_order.dropped, self.pes_order.reordered
+        return [self._at(f, skipped) for skipped, f in placed]
+
     def _place(self, f: codec.PesBatch) -> list[tuple[int, np.ndarray]]:
-        """Place a PES batch by its counter. A batch after a gap is held until the next one: if that
-        one falls inside the gap, the held counter was corrupted (the held batch is dropped)."""
-        out = []
-        if self._held is not None:
-            held, last = self._held
-            self._held = None
-            claimed, behind = (held.seq - last - 1) % codec.SEQ_MODULO, (f.seq - last - 1) % codec.SEQ_MODULO
-            if behind < claimed or (behind == claimed and not np.array_equal(f.counts, held.counts)):
-                self.counters.pes_dropped += 1
-                self.pes_seq.reset()
-                self.pes_seq.last = last
-            else:
-                out.append(self._at(held, claimed))
-        last = self.pes_seq.last
-        skipped = self.pes_seq.feed(f.seq)
-        if skipped is None:
-            self.counters.pes_dropped += 1
-        elif skipped and not out:
-            self._held = (f, last)
-        else:
-            out.append(self._at(f, skipped))
-        return out
+        """Place a PES batch by its counter (:class:`~hil.protocol.reassembly.Reassembler`)."""
+        return self._placed(self.pes_order.feed(f))
 
     def _at(self, f: codec.PesBatch, skipped: int) -> tuple[int, np.ndarray]:
         """Accept batch ``f`` after ``skipped`` missing ones."""
@@ -245,11 +232,8 @@ class CompensatorLoop:
         return k, np.asarray(f.counts, dtype=float) * self.info.pes_lsb_track
 
     def _release(self) -> list[tuple[int, np.ndarray]]:
-        """Accept the held batch (nothing followed it)."""
-        if self._held is None:
-            return []
-        (held, last), self._held = self._held, None
-        return [self._at(held, (held.seq - last - 1) % codec.SEQ_MODULO)]
+        """Nothing followed a waiting batch: decide on it now."""
+        return self._placed(self.pes_order.release())
 
     def _lost_before(self, k: int) -> None:
         """Count the batches skipped before sample ``k`` that never arrived."""
@@ -258,22 +242,14 @@ class CompensatorLoop:
     def _sync(self, sample: int) -> list[tuple[int, np.ndarray]]:
         """DRIVE_SYNC: the next PES batch starts at ``sample``; anchor the sequence counter there.
 
-        A held batch is accepted if it ends there, else its counter was corrupted (dropped).
+        A waiting chain of batches is placed if it ends there, else its counter was corrupted (dropped).
         """
-        out = []
-        if self._held is not None:
-            held, last = self._held
-            if self.pes_next + ((held.seq - last - 1) % codec.SEQ_MODULO + 1) * self.batch == sample:
-                out = self._release()
-            else:
-                self._held = None
-                self.counters.pes_dropped += 1
+        missing = -1 if self.pes_next is None else (sample - self.pes_next) // self.batch
+        out = self._placed(self.pes_order.anchor(missing, sample // self.batch - 1))
         if self.pes_next is None or sample < self.pes_received - self.info.sectors:  # first, or a restart
             self.pes_next = self.pes_received = self.status_sample = sample
         self._lost_before(sample)
         self.pes_next = sample
-        self.pes_seq.reset()
-        self.pes_seq.last = (sample // self.batch - 1) % codec.SEQ_MODULO
         return out
 
     def run(self, on_pes: Callable[[int, np.ndarray], bool | None], seconds: float | None = None) -> None:

@@ -1,0 +1,148 @@
+"""Placement of a batch stream by its 4-bit sequence counter, with anchors.
+
+A counter this short cannot tell a lost batch from a corrupted counter by itself;
+what tells them apart is what follows. :class:`Reassembler` places:
+
+- a batch that directly follows the last placed one at once (the normal flow);
+- a batch after a gap (the head of a *chain* of consecutive batches) once
+  ``confirm`` batches follow it consecutively, or once a later batch jumps
+  further ahead consistently (loss around it), or an anchor says where the
+  stream is;
+- a batch that closes the gap before a waiting chain (a reordered one) at once,
+  the chain still waiting for its confirmation.
+
+A counter that is contradicted is dropped and counted: a batch more than
+``REORDER_DEPTH`` behind the last placed, or the head of a chain whose
+continuation does not fit. Until the next confirmation or anchor every batch
+then waits for ``confirm`` successors, so two corrupted counters in a row are
+rarely taken for the stream (measured: 6e-5 of batches misplaced with 2 % of
+counters corrupted, none with loss, duplication or reordering alone; see
+tests/test_reassembly.py). After ``MAX_GAP`` batches without a place the
+counter is ambiguous: batches are dropped until the next anchor (the drive's
+DRIVE_SYNC), which fixes the counter of the next batch outright.
+"""
+
+from __future__ import annotations
+
+from typing import Generic, TypeVar
+
+from hil.algorithms.base import ParameterError
+from hil.protocol.codec import SEQ_MODULO
+
+MAX_GAP = 8  #: a counter up to this many batches ahead is a gap; further is behind (stale)
+REORDER_DEPTH = 2  #: a batch up to this many behind the last placed is late; further, its counter is doubtful
+
+B = TypeVar("B")  # a batch: anything with ``seq`` and ``counts``
+
+
+class Reassembler(Generic[B]):
+    """Places batches (objects with ``seq`` and ``counts``) of one stream; see the module doc.
+
+    :meth:`feed`, :meth:`anchor` and :meth:`release` return the placed batches as
+    ``(skipped, batch)``: ``skipped`` batches are missing before each one.
+    ``dropped`` counts batches never placed (duplicates and late ones included);
+    ``reordered`` the batches that came late (placed, or dropped when already passed).
+    """
+
+    def __init__(self, confirm: int = 2):
+        if not 1 <= confirm <= MAX_GAP:
+            raise ParameterError("confirm", confirm, f"1..{MAX_GAP}")
+        self.confirm = confirm
+        self.last: int | None = None  # counter of the last placed batch (or the anchor's)
+        self.chain: list[B] = []  # consecutive batches waiting, after ``gap`` missing ones
+        self.gap = 0
+        self.doubt = False
+        self.unplaced = 0  # batches received since the last one placed
+        self.dropped = self.duplicates = self.reordered = 0
+
+    def _ahead(self, seq: int, of: int) -> int:
+        return (seq - of - 1) % SEQ_MODULO
+
+    def feed(self, f: B) -> list[tuple[int, B]]:
+        """Account for one received batch."""
+        if self.last is None:
+            self.last = f.seq
+            return [(0, f)]
+        if self.unplaced >= MAX_GAP:  # so many batches without a place: the counter is ambiguous now
+            self.dropped += 1
+            return []
+        self.unplaced += 1
+        out = self._feed(f)
+        if out:
+            self.unplaced = len(self.chain)
+        return out
+
+    def _feed(self, f: B) -> list[tuple[int, B]]:
+        if any(c.seq == f.seq and _same(c, f) for c in self.chain):
+            self.duplicates += 1
+            self.dropped += 1
+            return []
+        ahead = self._ahead(f.seq, self.last)
+        if not self.chain:
+            return self._start(f, ahead)
+        end = self._ahead(f.seq, self.chain[-1].seq)
+        if end == 0:  # the chain goes on
+            self.chain.append(f)
+            if len(self.chain) <= self.confirm:
+                return []
+            self.doubt = False
+            return self._take_chain()
+        if ahead == self.gap + len(self.chain) + end <= MAX_GAP and not self.doubt:
+            # a further gap: the chain stands, unconfirmed only by loss
+            return self._take_chain() + self._start(f, end)
+        if ahead == self.gap - 1 and not self.doubt:  # closes the gap before the chain: a reordered batch
+            self.gap, self.last = 0, f.seq
+            self.reordered += 1
+            return [(ahead, f)]
+        # the chain is contradicted: its first counter is doubtful; the rest are placed afresh
+        rest, self.chain = self.chain[1:], []
+        self.dropped += 1
+        self.doubt = True
+        return [placed for g in [*rest, f] for placed in self._feed(g)]
+
+    def _start(self, f: B, ahead: int) -> list[tuple[int, B]]:
+        if ahead > MAX_GAP:  # behind the last placed: late (reordered), a repeat, or a corrupted counter
+            self.dropped += 1
+            self.duplicates += ahead == SEQ_MODULO - 1
+            self.reordered += SEQ_MODULO - 1 - REORDER_DEPTH <= ahead < SEQ_MODULO - 1
+            self.doubt |= ahead < SEQ_MODULO - 1 - REORDER_DEPTH
+            return []
+        if ahead == 0 and not self.doubt:
+            self.last = f.seq
+            return [(0, f)]
+        self.chain, self.gap = [f], ahead
+        return []
+
+    def _take_chain(self) -> list[tuple[int, B]]:
+        out = [(self.gap if i == 0 else 0, c) for i, c in enumerate(self.chain)]
+        self.last = self.chain[-1].seq
+        self.chain, self.gap = [], 0
+        return out
+
+    def release(self) -> list[tuple[int, B]]:
+        """Nothing followed the chain: it is placed, unless counters were contradicted (dropped)."""
+        if self.doubt:
+            self.dropped += len(self.chain)
+            self.chain, self.gap = [], 0
+            return []
+        return self._take_chain() if self.chain else []
+
+    def anchor(self, missing: int, last: int) -> list[tuple[int, B]]:
+        """An anchor: ``missing`` batches are due before it and the next batch follows counter ``last``.
+
+        A waiting chain that ends there is placed (or that ends before it, the rest lost,
+        unless counters were contradicted); any other is dropped.
+        """
+        out = []
+        end = self.gap + len(self.chain)
+        if self.chain and (end == missing or end < missing and not self.doubt):
+            out = self._take_chain()
+        else:
+            self.dropped += len(self.chain)
+            self.chain, self.gap = [], 0
+        self.last, self.doubt, self.unplaced = last % SEQ_MODULO, False, 0
+        return out
+
+
+def _same(a, b) -> bool:
+    return list(a.counts) == list(b.counts)

@@ -1,0 +1,145 @@
+"""Placement of PES batches by their 4-bit counter (hil.protocol.reassembly).
+
+Each stream is built here with its true batch index in ``counts``, so a placement is
+checked against the truth independently of the placement logic.
+"""
+
+import random
+from dataclasses import dataclass
+
+import pytest
+
+from hil.algorithms.base import ParameterError
+from hil.protocol.reassembly import Reassembler
+
+PER_ANCHOR = 24  # batches per revolution in graham2006 (120 sectors / 5): one anchor (DRIVE_SYNC) each
+
+
+@dataclass(frozen=True)
+class Batch:
+    seq: int
+    counts: tuple[int, ...]
+
+    @property
+    def index(self) -> int:
+        return self.counts[0]
+
+
+def batch(i: int, seq: int | None = None) -> Batch:
+    return Batch(i % 16 if seq is None else seq, (i, i))
+
+
+def place(r: Reassembler, stream, start: int = 0) -> list[tuple[int, int]]:
+    """Feed ``stream`` (Batch or ("anchor", next_index)); returns (placed at, true index) pairs."""
+    out, pos = [], start - 1
+    for item in stream:
+        if isinstance(item, tuple):
+            got = r.anchor(item[1] - pos - 1, item[1] - 1)
+        else:
+            got = r.feed(item)
+        for skipped, b in got:
+            pos += skipped + 1
+            out.append((pos, b.index))
+        if isinstance(item, tuple):
+            pos = item[1] - 1
+    return out
+
+
+def test_in_order_stream_is_placed_at_once_across_the_wrap():
+    r = Reassembler()
+    for i in range(40):
+        assert r.feed(batch(i)) == [(0, batch(i))]
+    assert r.dropped == 0
+
+
+def test_a_gap_waits_for_confirmation_then_counts_the_lost():
+    r = Reassembler(confirm=2)
+    placed = place(r, [batch(0), batch(1), batch(4), batch(5)])
+    assert placed == [(0, 0), (1, 1)]  # batch 4 is after a gap: it waits for two successors
+    placed = place(r, [batch(6)], start=2)
+    assert placed == [(4, 4), (5, 5), (6, 6)]  # ... and is placed with batches 2, 3 lost
+
+
+def test_loss_around_a_single_batch_keeps_it():
+    # 0, [1 lost], 2, [3 lost], 4, 5, 6: batch 2 has no successor, but 4 jumps ahead consistently
+    placed = place(Reassembler(), [batch(i) for i in (0, 2, 4, 5, 6, 7)])
+    assert placed == [(i, i) for i in (0, 2, 4, 5, 6, 7)]
+
+
+def test_a_reordered_batch_closes_the_gap():
+    placed = place(Reassembler(), [batch(i) for i in (0, 1, 3, 2, 4, 5, 6)])
+    assert sorted(placed) == [(i, i) for i in range(7)]
+
+
+def test_duplicates_are_dropped_and_counted():
+    r = Reassembler()
+    placed = place(r, [batch(i) for i in (0, 1, 1, 2, 4, 4, 5, 6)])
+    assert placed == [(i, i) for i in (0, 1, 2, 4, 5, 6)] and r.duplicates == r.dropped == 2
+
+
+def test_corrupted_counters_are_dropped_not_misplaced():
+    # batch 2 claims 9 (forward); batch 5 claims 14 (backward); batch 9 claims 13 then 10 looks like 9's successor
+    stream = [batch(0), batch(1), batch(2, seq=9), batch(3), batch(4), batch(5, seq=14), batch(6), batch(7),
+              batch(8), batch(9, seq=13), batch(10, seq=9), batch(11), batch(12), batch(13), batch(14)]
+    r = Reassembler()
+    placed = place(r, stream)
+    assert all(at == true for at, true in placed)  # nothing at a wrong index: contradicted ones are dropped
+    assert r.dropped >= 3 and [true for _, true in placed][-4:] == [11, 12, 13, 14]  # the stream goes on
+
+
+def test_an_anchor_places_a_chain_that_fits_and_drops_one_that_does_not():
+    r = Reassembler()
+    # a chain claiming batches 3, 4 before an anchor saying batch 5 comes next: placed (1, 2 lost)
+    assert place(r, [batch(0), batch(3), batch(4), ("anchor", 5)]) == [(0, 0), (3, 3), (4, 4)]
+    r = Reassembler()
+    # a chain claiming to run past the anchor: its counter was wrong, dropped
+    assert place(r, [batch(0), batch(1, seq=7), ("anchor", 2), batch(2)]) == [(0, 0), (2, 2)]
+    assert r.dropped == 1
+
+
+def test_confirm_is_checked():
+    with pytest.raises(ParameterError, match="confirm"):
+        Reassembler(confirm=0)
+
+
+def _faulty_stream(kind: str, rate: float, n: int, seed: int):
+    rng, held = random.Random(seed), None
+    for i in range(n):
+        if i % PER_ANCHOR == 0:
+            yield ("anchor", i)
+        b = batch(i)
+        if rng.random() < rate:
+            if kind == "loss":
+                continue
+            if kind == "duplicate":
+                yield b
+            if kind == "corrupt_seq":
+                b = batch(i, seq=rng.choice([s for s in range(16) if s != i % 16]))
+            if kind == "reorder" and held is None:
+                held = b
+                continue
+        yield b
+        if held is not None and held is not b:
+            yield held
+            held = None
+
+
+@pytest.mark.parametrize("kind", ["loss", "duplicate", "reorder", "corrupt_seq"])
+def test_two_percent_faults_of_each_class(kind):
+    n = 24000
+    stream = list(_faulty_stream(kind, 0.02, n, seed=7))
+    delivered = {b.index for b in stream if isinstance(b, Batch)}
+    r = Reassembler()
+    placed = place(r, stream)
+    misplaced = sum(at != true for at, true in placed)
+    if kind == "corrupt_seq":
+        # two corrupted counters in a row can agree with each other; over 4e5 simulated batches at 2 %
+        # 6e-5 of batches were misplaced (the rule it replaced: 2.5e-3): ~1.5 expected here, 8 is 5 sigma
+        assert misplaced <= 8 and len(placed) >= 0.95 * n
+    else:
+        assert misplaced == 0
+    if kind in ("loss", "duplicate"):  # every batch that arrived is placed, once
+        assert sorted(true for _, true in placed) == sorted(delivered)
+        assert r.dropped == r.duplicates
+    if kind == "reorder":  # a batch reordered across an anchor is stale: a few are dropped, none misplaced
+        assert len(placed) >= 0.995 * n
