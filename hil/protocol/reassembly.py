@@ -116,7 +116,7 @@ class Reassembler(Generic[B]):
     def _take_chain(self) -> list[tuple[int, B]]:
         out = [(self.gap if i == 0 else 0, c) for i, c in enumerate(self.chain)]
         self.last = self.chain[-1].seq
-        self.chain, self.gap = [], 0
+        self.chain, self.gap, self.unplaced = [], 0, 0
         return out
 
     def release(self) -> list[tuple[int, B]]:
