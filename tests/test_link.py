@@ -126,3 +126,20 @@ def test_lockstep_over_vcan(graham):
     finally:
         proc.terminate()
         proc.wait(5)
+
+
+def test_socketcand_partial_read_warnings_are_quiet_and_others_pass(caplog):
+    import logging
+
+    from hil.protocol import link as link_module
+
+    logger = logging.getLogger("can.interfaces.socketcand.socketcand")
+    flt = link_module._PartialReads()
+    logger.addFilter(flt)
+    try:
+        with caplog.at_level(logging.WARNING, logger=logger.name):
+            logger.warning("Got incomplete message => waiting for more data")
+            logger.warning("Incomplete message exceeds 200 chars => Discarding")
+        assert [r.getMessage() for r in caplog.records] == ["Incomplete message exceeds 200 chars => Discarding"]
+    finally:
+        logger.removeFilter(flt)

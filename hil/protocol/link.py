@@ -9,6 +9,7 @@ keyword arguments. URLs: ``socketcand://HOST:PORT[/CHANNEL]`` (python-can's
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 from urllib.parse import urlparse
@@ -40,8 +41,19 @@ def bus_config(link: str | None = None, **overrides: Any) -> dict[str, Any]:
     return cfg
 
 
+class _PartialReads(logging.Filter):
+    """python-can's socketcand interface warns of every frame split across TCP reads: normal, not news."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "incomplete message => waiting" not in record.getMessage()
+
+
 def open_bus(config: dict[str, Any]) -> can.BusABC:
     """A python-can bus, unmodified, from :func:`bus_config`."""
+    if config.get("interface") == "socketcand":
+        logger = logging.getLogger("can.interfaces.socketcand.socketcand")
+        if not any(isinstance(f, _PartialReads) for f in logger.filters):
+            logger.addFilter(_PartialReads())
     return can.Bus(**config)
 
 
