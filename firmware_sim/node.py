@@ -70,13 +70,12 @@ class DriveNode:
 
     # ---- frames in -------------------------------------------------------------------------
     def _handle(self, frames: list[tuple[int, bytes, float]]) -> None:
-        counters = self.drive.counters
         for arb, data, t in frames:
             self.last_rx = t
             try:
                 msg = codec.decode(arb, data)
             except codec.FrameError:
-                counters.rejected += 1
+                self._reject()
                 continue
             if isinstance(msg, codec.InjectionBatch):
                 self._injection(msg, t)
@@ -87,7 +86,7 @@ class DriveNode:
             elif isinstance(msg, codec.InfoRequest):
                 self.outbox += [codec.encode(p) for p in codec.info_pages(self.drive.info, self.batch)]
             else:  # a frame of the drive's own kind, from another node
-                counters.rejected += 1
+                self._reject()
 
     def _injection(self, msg: codec.InjectionBatch, t: float) -> None:
         """Place an injection batch by its 4-bit counter, relative to the next batch expected.
@@ -97,9 +96,8 @@ class DriveNode:
         the look-ahead is a single batch there is no time to wait and the gap is taken.
         """
         e = self.engaged
-        counters = self.drive.counters
         if e is None or e.ramp_out or msg.channel != e.channel or len(msg.counts) != self.batch:
-            counters.rejected += 1
+            self._reject()
             return
         lsb = self.drive.info.dac_lsb if e.channel is Channel.DAC else self.drive.info.ref_lsb_track
         values = (np.asarray(msg.counts, dtype=float) * lsb, t)
@@ -108,18 +106,22 @@ class DriveNode:
         if held is not None:
             held_gap, held_values = held
             if gap == 1:  # the held counter was corrupt: it was the expected batch
-                counters.rejected += 1
+                self._reject()
                 self._place(0, held_values)
                 self._place(0, values)
                 return
             self._place(held_gap, held_values)  # the gap was real
             gap = (msg.seq - self.rx_batch) % codec.SEQ_MODULO
         if gap > reassembly.MAX_GAP:  # duplicate, reordered or stale
-            counters.rejected += 1
+            self._reject()
         elif gap and e.lookahead > self.batch:
             self.held = (gap, values)
         else:
             self._place(gap, values)
+
+    def _reject(self) -> None:
+        self.drive.counters.rejected += 1
+        self.drive.counters.flags.add("rejected")
 
     def _place(self, gap: int, values: tuple[np.ndarray, float]) -> None:
         if gap:

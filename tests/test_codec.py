@@ -131,7 +131,8 @@ def test_decoded_fields_and_types():
     engage = decode(0x080, bytes.fromhex("0105000000000000"))
     assert engage.command is Command.ENGAGE and engage.channel == 5
     assert not isinstance(engage.channel, Channel)
-    status = decode(0x181, bytes.fromhex("02e8000000000000"))  # reserved flag bits 5-7 set: ignored
+    assert decode(0x181, bytes.fromhex("0228000000000000")).flags == StatusFlags.WATCHDOG | StatusFlags.REJECTED
+    status = decode(0x181, bytes.fromhex("02c8000000000000"))  # reserved flag bits 6-7 set: ignored
     assert status.state is DriveState.WATCHDOG and status.flags == StatusFlags.WATCHDOG
 
 
@@ -202,7 +203,7 @@ def test_decode_raises_only_frame_error(fid, data):
     (Engage(Command.ENGAGE, Channel.DAC, 70000), "ENGAGE.lookahead"),
     (Engage(Command.ENGAGE, Channel.DAC, -1), "ENGAGE.lookahead"),
     (DriveSync(1 << 32, 0), "DRIVE_SYNC.sample_index"),
-    (DriveStatus(DriveState.IDLE, 32, 0, 0, 0), "DriveStatus.flags"),
+    (DriveStatus(DriveState.IDLE, 64, 0, 0, 0), "DriveStatus.flags"),
     (DriveInfoPage(1, {"fs_hz": math.nan}), "DRIVE_INFO.fs_hz"),
     (DriveInfoPage(1, {"fs_hz": 1e39}), "DRIVE_INFO.fs_hz"),
     (DriveInfoPage(11, {}), "DriveInfoPage.page"),

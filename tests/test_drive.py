@@ -109,5 +109,7 @@ def test_drive_places_injection_batches_by_counter_and_re_anchors(graham, seqs, 
         node._injection(codec.InjectionBatch(channel=Channel.DAC, seq=s, counts=np.full(5, s, np.int16)), 0.0)
     assert sorted(node.inj) == placed[:len(node.inj)] and set(node.inj) <= set(placed)
     assert node.drive.counters.lost == lost and node.drive.counters.rejected == rejected
+    # the revolution's DRIVE_STATUS tells the compensator that frames were rejected (flag bit 5)
+    assert (codec.StatusFlags.REJECTED in node.status().flags) == (rejected > 0)
     if 9 in seqs:  # the corrupted batch's samples are used where they belong
         assert node.inj[2][0][0] == 9 * node.drive.info.dac_lsb

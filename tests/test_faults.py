@@ -84,6 +84,9 @@ def test_pes_latency_spikes_lose_nothing_in_lockstep(reference_drive):
     url, ref = reference_drive
     row = faults.link_row(url, "stall", rate=0.02, revolutions=100, reference=ref)
     assert row["injected"] > 20 and row["lost"] == row["misplaced"] == 0 and row["placed"] == row["span"]
+    # stalls are 1-20 ms (uniform), counted when a PES gap exceeds 2.4 ms (4 batch periods): ~93 % of them,
+    # fewer when two stalls overlap; more than a few stray gaps on a loaded host would be a wrong threshold
+    assert 0.6 * row["injected"] <= row["detected"] <= 1.1 * row["injected"] + 5
 
 
 def test_adaptation_is_frozen_while_pes_is_lost_then_learning_goes_on(drive):
@@ -98,6 +101,7 @@ def test_injection_faults_on_a_realtime_drive_are_reported_and_stay_safe(realtim
     row = faults.upstream_row(realtime_drive, kinds, rate=0.01, seconds=2.0)
     assert row["injected"] > 30
     assert row["drive_lost"] > 0 and row["drive_late"] > 0  # the drive's DRIVE_STATUS counts reach us
+    assert row["drive_rejected_revolutions"] > 0  # ... and its flag for frames it rejected
     assert row["frozen_revolutions"] > 0  # ... and freeze the adaptation
     assert row["unsafe"] == 0 and row["link_faults"] == 0 and row["state"] == "learning"
 

@@ -236,7 +236,7 @@ def link_row(url: str, kind: str, rate: float = 0.02, revolutions: int = 300, se
     injected = px.counters[DOWN][kind]
     detected = {"loss": c.pes_lost, "duplicate": c.pes_dropped, "reorder": c.pes_reordered,
                 "corrupt_seq": c.pes_dropped, "corrupt_length": link.counters.rejected.get("length", 0),
-                "corrupt_id": link.counters.rejected.get("unknown_id", 0), "stall": 0}[kind]
+                "corrupt_id": link.counters.rejected.get("unknown_id", 0), "stall": c.pes_stalls}[kind]
     return _row(f"pes_{kind}", direction=DOWN, rate=rate, injected=injected, detected=detected,
                 detection_s=0.0 if detected else None, recovered=lost + placed >= span,
                 data_lost=misplaced, unsafe=0, placed=placed, lost=lost, dropped=c.pes_dropped,
@@ -254,6 +254,7 @@ def upstream_row(url: str, kinds: tuple[str, ...], rate: float = 0.01, seconds: 
             comp = _learn(svc, 2)
             before = _drive_counters(svc)
             it0, frozen0 = comp.iteration, svc.frozen_revolutions
+            flagged0 = svc.loop.counters.drive_rejected_revolutions
             px.set_faults(up=LinkFaults(**{k: rate for k in kinds}, ids=INJ_IDS))
             t0 = time.perf_counter()
             svc.run(seconds=seconds)
@@ -263,11 +264,13 @@ def upstream_row(url: str, kinds: tuple[str, ...], rate: float = 0.01, seconds: 
             injected = sum(px.counters[UP][k] for k in kinds)
             lost = after.get("drive_lost", 0) - before.get("drive_lost", 0)
             late = after.get("drive_late", 0) - before.get("drive_late", 0)
-            row = _row("inj_" + "+".join(kinds), direction=UP, rate=rate, injected=injected,
-                       detected=lost + (late // svc.loop.batch if "stall" in kinds else 0),
-                       detection_s=0.0 if lost or late else None,
+            flagged = svc.loop.counters.drive_rejected_revolutions - flagged0  # revolutions, not frames
+            detected = lost + flagged + (late // svc.loop.batch if "stall" in kinds else 0)
+            row = _row("inj_" + "+".join(kinds), direction=UP, rate=rate, injected=injected, detected=detected,
+                       detection_s=0.0 if detected else None,
                        recovered=svc.state == "learning" and not svc.faults and comp.iteration > it0,
                        unsafe=check.unsafe + after.get("drive_clamped", 0), drive_lost=lost, drive_late=late,
+                       drive_rejected_revolutions=flagged,
                        frozen_revolutions=svc.frozen_revolutions - frozen0, link_faults=len(svc.faults),
                        iterations=comp.iteration - it0, state=svc.state, alarm=svc.status.alarm,
                        wall_s=round(time.perf_counter() - t0, 2))

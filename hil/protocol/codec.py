@@ -93,6 +93,7 @@ class StatusFlags(enum.IntFlag):
     LOST = 4
     WATCHDOG = 8
     DAC_SATURATED = 16
+    REJECTED = 32
 
 
 @functools.cache
@@ -186,7 +187,7 @@ class DriveStatus(_Frame):
 
     def signals(self) -> dict[str, Any]:
         if not isinstance(self.flags, int) or self.flags & ~sum(StatusFlags):
-            raise ParameterError("DriveStatus.flags", self.flags, "StatusFlags (bits 0..4)")
+            raise ParameterError("DriveStatus.flags", self.flags, "StatusFlags (bits 0..5)")
         s = {"state": self.state, "late": self.late, "lost": self.lost, "clamped": self.clamped}
         s.update({f"flag_{f.name.lower()}": int(f in StatusFlags(self.flags)) for f in StatusFlags})
         return _saturate(s, ("late", "lost", "clamped"))

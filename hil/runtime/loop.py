@@ -61,6 +61,8 @@ class LoopCounters:
     pes_lost: int = 0  # PES batches missing (sequence gaps)
     pes_dropped: int = 0  # PES batches dropped: duplicates, stale ones, contradicted counters
     pes_reordered: int = 0  # PES batches that came late (placed, or dropped if already passed)
+    pes_stalls: int = 0  # PES arrival gaps longer than the loop's ``stall_s`` (latency spikes)
+    drive_rejected_revolutions: int = 0  # DRIVE_STATUS frames flagging frames the drive rejected
     sent_batches: int = 0
     clamped: int = 0  # samples limited by the safety limits
     late: int = 0  # batches whose answer left later than the slack allows (our estimate)
@@ -68,7 +70,8 @@ class LoopCounters:
 
     def to_dict(self) -> dict:
         return {"pes_batches": self.pes_batches, "pes_lost": self.pes_lost, "pes_dropped": self.pes_dropped,
-                "pes_reordered": self.pes_reordered,
+                "pes_reordered": self.pes_reordered, "pes_stalls": self.pes_stalls,
+                "drive_rejected_revolutions": self.drive_rejected_revolutions,
                 "sent_batches": self.sent_batches,
                 "clamped": self.clamped, "late": self.late, **self.drive_status}
 
@@ -110,6 +113,9 @@ class CompensatorLoop:
         self.limits = limits
         self.clock = clock or MonotonicClock()
         self.timeout_s = timeout_s
+        #: a PES arrival gap longer than this is a stall: four batch periods, at least 2 ms (the p99
+        #: scheduling jitter of these hosts is ~1 ms)
+        self.stall_s = max(0.002, 4 * b / self.info.fs_hz)
         self.counters = LoopCounters()
         self.compensator: Compensator | None = None
         self.channel: Channel | None = None
@@ -206,6 +212,7 @@ class CompensatorLoop:
         if isinstance(f, codec.DriveStatus):
             self.counters.drive_status = {"drive_state": int(f.state), "drive_flags": int(f.flags),
                                           "drive_late": f.late, "drive_lost": f.lost, "drive_clamped": f.clamped}
+            self.counters.drive_rejected_revolutions += codec.StatusFlags.REJECTED in f.flags
             self.status_sample = self.pes_next or 0
             if self.compensator is not None and f.state != codec.DriveState.ENGAGED:
                 raise LinkFault(f"the drive is no longer engaged ({codec.DriveState(f.state).name}): "
@@ -276,6 +283,8 @@ class CompensatorLoop:
                     blocks[-1] = (blocks[-1][0], np.concatenate([blocks[-1][1], got[1]]))
                 else:
                     blocks.append(got)
+            if blocks and now - last_pes > self.stall_s:
+                self.counters.pes_stalls += 1
             for k, pes in blocks:  # contiguous PES handled as one block: one compensator call
                 last_pes = now
                 if hasattr(self.clock, "advance_to"):
