@@ -353,7 +353,8 @@ def heartbeat_row(url: str, direction: str, seed: int = 5) -> dict:
             ok = _run_until(svc, _resumed(comp), 15)
             _run_until(svc, lambda s: comp.iteration >= it0 + 1, 10)
             row = _row(f"{'compensator' if direction == UP else 'drive'}_heartbeat_lost", direction=direction,
-                       injected=px.counters[direction]["loss"], detected=len(svc.faults), detection_s=detected,
+                       injected=1, frames_dropped=px.counters[direction]["loss"], detected=min(len(svc.faults), 1),
+                       detection_s=detected,
                        detection_revolutions=revs, recovered=ok and comp.iteration >= it0 + 1,
                        data_lost=max(0, it0 - comp.iteration), ramped_to_zero=bool(gains) and min(gains) == 0.0,
                        alarm=svc.faults[0]["alarm"] if svc.faults else None)

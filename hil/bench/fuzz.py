@@ -12,6 +12,8 @@ from __future__ import annotations
 import json
 import math
 import re
+import sys
+import time
 import tomllib
 from typing import Any
 
@@ -217,9 +219,23 @@ def run_fuzz(examples: int, service=None) -> dict:
         targets.append(("request", requests(), lambda v, p: check_request(service, v, p)))
     out = {}
     for name, strategy, check in targets:
+        ran = [0]
+        t0 = time.perf_counter()
+
+        def counted(*args, check=check, ran=ran, name=name, t0=t0):
+            ran[0] += 1
+            if ran[0] % 10000 == 0:
+                _progress(f"fuzz {name}: {ran[0]} examples, {time.perf_counter() - t0:.0f} s")
+            check(*args)
+
         try:
-            property_of(check, strategy, examples)()
-            out[name] = {"examples": examples, "failures": 0}
+            property_of(counted, strategy, examples)()
+            out[name] = {"examples": ran[0], "failures": 0}
         except Exception as exc:  # noqa: BLE001 - a failing property is a result of the bench
-            out[name] = {"examples": examples, "failures": 1, "error": f"{type(exc).__name__}: {exc}"[:1000]}
+            out[name] = {"examples": ran[0], "failures": 1, "error": f"{type(exc).__name__}: {exc}"[:1000]}
+        out[name]["seconds"] = round(time.perf_counter() - t0, 1)
     return out
+
+
+def _progress(msg: str) -> None:
+    print(f"[bench faults] {msg}", file=sys.stderr, flush=True)
