@@ -439,3 +439,24 @@ def test_plot_figures(tmp_path):
     assert [f.split("/")[-1] for f in files] == ["fig6_three_sigma.png", "fig7_spectrum.png", "fig8_phase_mismatch.png",
                                                  "fig9_compare.png", "fig11_parameters.png", "fig12_step_size.png"]
     assert all((tmp_path / "fig" / f.split("/")[-1]).stat().st_size > 5000 for f in files)
+
+
+def _first_trip(guard, powers) -> int | None:
+    return next((i for i, p in enumerate(powers) if guard.update(float(p)) is not None), None)
+
+
+def test_growth_guard_ignores_noise_floor_scatter_and_catches_growth():
+    from hil.algorithms.mfxlms import GrowthGuard
+
+    rng = np.random.default_rng(0)
+    # V_h at the noise floor: gamma(4) scatter (coefficient of variation 0.5, wider than the 0.35 the soak
+    # showed on graham2006 with 60 harmonics), 20000 revolutions
+    floor = 3.8e-4 * rng.gamma(4.0, 0.25, 20000)
+    assert _first_trip(GrowthGuard(), floor) is None
+    assert _first_trip(GrowthGuard(smoothing=1), floor) is not None  # the single-revolution rule it replaced
+    # real divergence: x1.3 per revolution from the floor; 5 to fill the average, then 4x in ~6 more
+    growing = np.concatenate([floor[:50], floor[50] * 1.3 ** np.arange(1, 40)])
+    assert 50 <= _first_trip(GrowthGuard(), growing) <= 50 + 15
+    # a disturbance change (x10 in one revolution, then stationary) is a jump, not growth
+    jump = np.concatenate([floor[:50], 10 * floor[50:2000]])
+    assert _first_trip(GrowthGuard(), jump) is None

@@ -99,9 +99,9 @@ the revolution) and the applied amplitudes ``U`` give the observed change
 window of harmonics whose observed change opposes the prediction
 (``Re(conj(pred) dE) < 0``: a phase error > 90 deg) with a t-statistic below
 ``-guard_threshold``, or the auxiliary-error power of each revolution (``V_h``
-when ``v_h_revolutions`` is 1) rising in each of 3 revolutions to more than
-4x its minimum since adaptation (re)started or since the last jump (> 3x in
-one revolution: the disturbance changed), freezes the compensator and sets
+when ``v_h_revolutions`` is 1) growing (:class:`GrowthGuard`: averaged over 5
+revolutions, rising in each of 3 to more than 4x its minimum since adaptation
+(re)started or the last jump), freezes the compensator and sets
 ``internals()['fault']``.
 """
 
@@ -124,7 +124,6 @@ if TYPE_CHECKING:
 
 ALGORITHMS = ("mfxlms", "lms", "nlms", "rls")
 MAX_BLOCK = 40
-_GROWTH_REVOLUTIONS, _GROWTH_FACTOR, _JUMP = 3, 4.0, 3.0  # V_h rising 3 revolutions in a row to 4x its min
 
 
 def parse_harmonics(spec: str | list[int] | np.ndarray | None, sectors: int,
@@ -406,6 +405,43 @@ class SecondaryPathIdentifier:
                                            for k in ("theta", "info", "rhs"))
 
 
+class GrowthGuard:
+    """The growth rule of the divergence guard: the auxiliary-error power ``V_h`` per revolution,
+    averaged over ``smoothing`` revolutions, rising in each of ``revolutions`` revolutions to more
+    than ``factor`` times its minimum since the guard was (re)started. A jump by more than ``jump``
+    in one revolution is a change of the disturbance, not growth: the guard restarts.
+
+    The average matters: one revolution's ``V_h`` at the noise floor scatters 0.4x-2x its mean, and
+    its minimum with a chance rise tripped the rule (3 in 340 MFX-LMS starts of the soak).
+    """
+
+    def __init__(self, revolutions: int = 3, factor: float = 4.0, jump: float = 3.0, smoothing: int = 5):
+        self.factor, self.jump = factor, jump
+        self._recent: deque[float] = deque(maxlen=smoothing)  # V_h of the last revolutions
+        self._means: deque[float] = deque(maxlen=revolutions + 1)
+        self._min = np.inf
+
+    def reset(self) -> None:
+        self._recent.clear()
+        self._means.clear()
+        self._min = np.inf
+
+    def update(self, power: float) -> float | None:
+        """Account for one revolution's ``V_h`` while adapting; the growth ratio when the rule trips."""
+        if self._recent and power > self.jump * self._recent[-1]:
+            self.reset()
+        self._recent.append(power)
+        if len(self._recent) < self._recent.maxlen:
+            return None
+        mean = float(np.mean(self._recent))
+        self._means.append(mean)
+        self._min = min(self._min, mean)
+        m = np.asarray(self._means)
+        if m.size == self._means.maxlen and np.all(np.diff(m) > 0) and m[-1] > self.factor * self._min:
+            return m[-1] / self._min
+        return None
+
+
 class _PhaseGuard:
     """Observed vs predicted per-revolution change of the PES harmonics (complex amplitudes).
 
@@ -661,8 +697,7 @@ class MfxLmsCompensator(Compensator):
         self._v_sum, self._v_count = 0.0, 0
         self._rev_acc = self._rev_power = 0.0  # sum of ebar^2 over the current revolution, mean of the last
         self.v_h, self.mu, self.adapting = 0.0, 0.0, True
-        self._v_history: deque[float] = deque(maxlen=_GROWTH_REVOLUTIONS + 1)
-        self._v_min = np.inf
+        self._growth = GrowthGuard()
         self._e_rev, self._acc_u, self._acc_n = np.zeros(self.info.sectors), np.zeros(n2), 0
         self._forced = np.zeros(self.harmonics.size, dtype=bool)
         self._active = np.zeros(self.harmonics.size, dtype=bool)
@@ -815,17 +850,10 @@ class MfxLmsCompensator(Compensator):
         bad = self._guard.update(e, u, self.r_bar)
         if bad is not None:
             self.fault = f"phase mismatch > 90 deg at harmonic {self.harmonics[bad[0]]} (cos {bad[1]:.2f})"
-        power = self._rev_power  # of this revolution alone (V_h may average several)
-        if not (self.adapting and self.mu > 0) or self._v_history and power > _JUMP * self._v_history[-1]:
-            self._v_history.clear()  # not adapting, or a jump: the disturbance changed
-            self._v_min = np.inf
-        if self.adapting and self.mu > 0:
-            self._v_history.append(power)
-            self._v_min = min(self._v_min, power)
-        v = np.asarray(self._v_history)
-        if (v.size == _GROWTH_REVOLUTIONS + 1 and np.all(np.diff(v) > 0)
-                and v[-1] > _GROWTH_FACTOR * self._v_min):
-            self.fault = f"auxiliary error power rising, {v[-1] / self._v_min:.1f}x its minimum while adapting"
+        if not (self.adapting and self.mu > 0):
+            self._growth.reset()
+        elif (ratio := self._growth.update(self._rev_power)) is not None:  # this revolution's V_h alone
+            self.fault = f"auxiliary error power rising, {ratio:.1f}x its minimum while adapting"
         if self.fault:
             self.frozen = True
 
@@ -857,8 +885,7 @@ class MfxLmsCompensator(Compensator):
         super().freeze(frozen)
         if not frozen:
             self.fault = ""
-            self._v_history.clear()
-            self._v_min = np.inf
+            self._growth.reset()
             if self._guard:
                 self._guard.reset()
 
