@@ -17,6 +17,7 @@ so it learns from the first revolution, without identification.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import gc
 import json
 import logging
@@ -701,7 +702,9 @@ def unauthorised_row(workdir: Path) -> dict:
 
 # ---- soak ----------------------------------------------------------------------------------------------
 def _rss_mb() -> float:
-    gc.collect()  # what is garbage is not growth
+    gc.collect()  # what is garbage is not growth; nor is what the allocator keeps after it is freed
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
     for line in Path("/proc/self/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
