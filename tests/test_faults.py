@@ -47,8 +47,11 @@ def test_fault_parameters_are_checked():
 def test_proxy_without_faults_is_transparent(reference_drive):
     url, ref = reference_drive
     row = faults.link_row(url, "loss", rate=0.0, revolutions=100, reference=ref)
-    # every batch arrives once, in place, bit for bit the in-process drive's (independent computation)
-    assert row["placed"] == row["span"] >= 95 * N // 5 and row["lost"] == row["dropped"] == row["misplaced"] == 0
+    # every batch arrives once, in place, bit for bit the in-process drive's (independent computation);
+    # the span starts after the first block handed on, which holds up to the look-ahead (5 revolutions)
+    # and the batches in flight with it
+    assert row["placed"] == row["span"] >= (100 - 6) * N // 5
+    assert row["lost"] == row["dropped"] == row["misplaced"] == 0
 
 
 @pytest.mark.parametrize("kind", ["loss", "duplicate", "reorder"])
