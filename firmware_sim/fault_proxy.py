@@ -43,6 +43,8 @@ from dataclasses import dataclass, field, fields
 from hil.algorithms.base import ParameterError
 from hil.protocol import codec
 
+from .ports import read_chunk
+
 UP, DOWN = "up", "down"
 KINDS = ("loss", "duplicate", "reorder", "corrupt_seq", "corrupt_length", "corrupt_id", "stall")
 REORDER_WAIT_S = 0.005  #: a held frame goes out alone when no other frame follows within this
@@ -223,10 +225,7 @@ class FaultProxy:
             conn = next((c for c in self._connections if sock in c.streams), None)
             if conn is None:
                 continue
-            try:
-                data = sock.recv(65536)
-            except OSError:
-                data = b""
+            data = read_chunk(sock)
             if not data:
                 self._close(conn)
                 continue

@@ -44,6 +44,14 @@ class Port(ABC):
         pass
 
 
+def read_chunk(sock: socket.socket) -> bytes:
+    """What a ready socket has; ``b""`` when it closed or failed."""
+    try:
+        return sock.recv(65536)
+    except OSError:
+        return b""
+
+
 class _Client:
     def __init__(self, sock: socket.socket):
         self.sock = sock
@@ -115,10 +123,7 @@ class SocketcandServer(Port):
                 self._accept()
                 continue
             client = next(c for c in self.clients if c.sock is s)
-            try:
-                chunk = s.recv(65536)
-            except OSError:
-                chunk = b""
+            chunk = read_chunk(s)
             if not chunk:
                 self._drop(client)
                 continue
