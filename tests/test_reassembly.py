@@ -97,6 +97,28 @@ def test_an_anchor_places_a_chain_that_fits_and_drops_one_that_does_not():
     assert r.dropped == 1
 
 
+def test_a_late_repeat_while_a_chain_waits_costs_nothing():
+    # batch 1 arrives after 2 and then again (reordered and duplicated): all of 0-6 placed, in place
+    placed = place(Reassembler(), [("anchor", 0)] + [batch(i) for i in (0, 2, 1, 1, 3, 4, 5, 6)])
+    assert placed == [(i, i) for i in range(7)]
+
+
+def test_a_loss_longer_than_the_counter_window_waits_for_the_anchor():
+    # batches 1-13 lost: 14 and 15 look like late ones (counters 14, 15 behind 0) and 16 on looks in order;
+    # none of them may be placed 16 batches early: they are dropped until the anchor, then all is in place
+    r = Reassembler()
+    stream = [("anchor", 0), batch(0)] + [batch(i) for i in range(14, 24)] + [("anchor", 24)] + \
+        [batch(i) for i in range(24, 30)]
+    assert place(r, stream) == [(0, 0)] + [(i, i) for i in range(24, 30)] and r.dropped == 10
+
+
+def test_an_anchor_does_not_take_a_chain_a_whole_counter_turn_away():
+    # batch 18 alone (1-17 lost) claims counter 2; the anchor says 24 comes next: 18 cannot be placed at 2
+    r = Reassembler()
+    assert place(r, [("anchor", 0), batch(0), batch(18), ("anchor", 24), batch(24)]) == [(0, 0), (24, 24)]
+    assert r.dropped == 1
+
+
 def test_confirm_is_checked():
     with pytest.raises(ParameterError, match="confirm"):
         Reassembler(confirm=0)
@@ -134,8 +156,8 @@ def test_two_percent_faults_of_each_class(kind):
     misplaced = sum(at != true for at, true in placed)
     if kind == "corrupt_seq":
         # two corrupted counters in a row can agree with each other; over 4e5 simulated batches at 2 %
-        # 6e-5 of batches were misplaced (the rule it replaced: 2.5e-3): ~1.5 expected here, 8 is 5 sigma
-        assert misplaced <= 8 and len(placed) >= 0.95 * n
+        # 8e-5 of batches were misplaced (the rule it replaced: 2.5e-3): ~2 expected here, 9 is 5 sigma
+        assert misplaced <= 9 and len(placed) >= 0.95 * n
     else:
         assert misplaced == 0
     if kind in ("loss", "duplicate"):  # every batch that arrived is placed, once
@@ -143,3 +165,49 @@ def test_two_percent_faults_of_each_class(kind):
         assert r.dropped == r.duplicates
     if kind == "reorder":  # a batch reordered across an anchor is stale: a few are dropped, none misplaced
         assert len(placed) >= 0.995 * n
+
+
+def _loop_without_link():
+    """A CompensatorLoop's placement state alone (graham2006: 5-sample batches, 120 sectors)."""
+    from types import SimpleNamespace
+
+    from hil.runtime.loop import CompensatorLoop, LoopCounters
+
+    loop = object.__new__(CompensatorLoop)
+    loop.batch, loop.info, loop.counters = 5, SimpleNamespace(sectors=120, pes_lsb_track=1.0), LoopCounters()
+    loop.pes_order, loop._passed = Reassembler(), 0
+    loop.pes_next, loop.pes_received, loop.status_sample, loop.compensator = None, 0, 0, None
+    return loop
+
+
+def _drive_frames(revolutions: int):
+    from hil.protocol import codec
+
+    out = []
+    for i in range(revolutions * PER_ANCHOR):
+        if i % PER_ANCHOR == 0:
+            out.append(codec.DriveSync(sample_index=5 * i, revolution=i // PER_ANCHOR))
+        out.append(codec.PesBatch(seq=i % 16, counts=tuple([5 * i] * 5)))
+    return out
+
+
+@pytest.mark.parametrize("case", ["sync_after_its_batch", "late_duplicate_sync_and_batch"])
+def test_loop_takes_a_late_drive_sync_without_loss_or_repeats(case):
+    from hil.protocol import codec
+
+    frames = _drive_frames(3)
+    j = frames.index(codec.DriveSync(sample_index=120, revolution=1))
+    if case == "sync_after_its_batch":  # on a real bus PES (id 0x100) wins arbitration over DRIVE_SYNC (0x180)
+        frames[j], frames[j + 1] = frames[j + 1], frames[j]
+    else:  # a DRIVE_SYNC repeated three batches late, then a repeat of a batch
+        frames[j + 4:j + 4] = [frames[j], frames[j + 2]]
+    loop = _loop_without_link()
+    handed, waited = [], 0
+    for f in frames:
+        got = [(k, int(p[0])) for k, p in loop._frame(f)]
+        waited += isinstance(f, codec.PesBatch) and (f.counts[0], f.counts[0]) not in got
+        handed += got
+    assert [k for k, _ in handed] == list(range(0, 3 * 120, 5))  # every sample once, in order
+    assert all(k == true for k, true in handed) and loop.counters.pes_lost == 0
+    if case == "sync_after_its_batch":
+        assert waited == 0  # each batch handed on with its own frame: the late anchor adds no latency

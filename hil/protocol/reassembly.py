@@ -11,15 +11,18 @@ what tells them apart is what follows. :class:`Reassembler` places:
 - a batch that closes the gap before a waiting chain (a reordered one) at once,
   the chain still waiting for its confirmation.
 
-A counter that is contradicted is dropped and counted: a batch more than
-``REORDER_DEPTH`` behind the last placed, or the head of a chain whose
-continuation does not fit. Until the next confirmation or anchor every batch
-then waits for ``confirm`` successors, so two corrupted counters in a row are
-rarely taken for the stream (measured: 6e-5 of batches misplaced with 2 % of
-counters corrupted, none with loss, duplication or reordering alone; see
-tests/test_reassembly.py). After ``MAX_GAP`` batches without a place the
-counter is ambiguous: batches are dropped until the next anchor (the drive's
-DRIVE_SYNC), which fixes the counter of the next batch outright.
+A batch up to ``REORDER_DEPTH`` behind the last placed came late (or twice) and
+is dropped. A counter that is contradicted is dropped and counted: a batch
+further behind, or the head of a chain whose continuation does not fit. Until
+the next confirmation or anchor every batch then waits for ``confirm``
+successors, so two corrupted counters in a row are rarely taken for the stream
+(measured: 8e-5 of batches misplaced with 2 % of counters corrupted, none with
+loss, duplication or reordering alone; see tests/test_reassembly.py). After
+``MAX_GAP`` batches without a place, or when the stream carries on from a batch
+taken as late (the counter went round: a loss of 11-15 batches), the counter is
+ambiguous: batches are dropped until the next anchor (the drive's DRIVE_SYNC),
+which fixes the counter of the next batch outright. A loss of exactly 16
+batches cannot be seen in the counter; the anchor puts it right.
 """
 
 from __future__ import annotations
@@ -53,6 +56,8 @@ class Reassembler(Generic[B]):
         self.gap = 0
         self.doubt = False
         self.unplaced = 0  # batches received since the last one placed
+        self.placed: B | None = None  # the last placed batch (None after an anchor)
+        self.behind: int | None = None  # counter of the last batch dropped as behind (not a true repeat)
         self.dropped = self.duplicates = self.reordered = 0
 
     def _ahead(self, seq: int, of: int) -> int:
@@ -69,7 +74,7 @@ class Reassembler(Generic[B]):
         self.unplaced += 1
         out = self._feed(f)
         if out:
-            self.unplaced = len(self.chain)
+            self.unplaced, self.placed, self.behind = len(self.chain), out[-1][1], None
         return out
 
     def _feed(self, f: B) -> list[tuple[int, B]]:
@@ -78,7 +83,7 @@ class Reassembler(Generic[B]):
             self.dropped += 1
             return []
         ahead = self._ahead(f.seq, self.last)
-        if not self.chain:
+        if not self.chain or ahead >= SEQ_MODULO - 1 - REORDER_DEPTH:  # just behind the last placed: late
             return self._start(f, ahead)
         end = self._ahead(f.seq, self.chain[-1].seq)
         if end == 0:  # the chain goes on
@@ -103,9 +108,17 @@ class Reassembler(Generic[B]):
     def _start(self, f: B, ahead: int) -> list[tuple[int, B]]:
         if ahead > MAX_GAP:  # behind the last placed: late (reordered), a repeat, or a corrupted counter
             self.dropped += 1
-            self.duplicates += ahead == SEQ_MODULO - 1
+            repeat = ahead == SEQ_MODULO - 1 and self.placed is not None and _same(f, self.placed)
+            self.duplicates += repeat
+            if not repeat:
+                self.behind = f.seq
             self.reordered += SEQ_MODULO - 1 - REORDER_DEPTH <= ahead < SEQ_MODULO - 1
             self.doubt |= ahead < SEQ_MODULO - 1 - REORDER_DEPTH
+            return []
+        if self.behind is not None and f.seq == (self.behind + 1) % SEQ_MODULO:
+            # the stream goes on from a batch taken as behind: the counter went round (a long loss)
+            self.dropped += 1
+            self.unplaced = MAX_GAP  # ambiguous: wait for the anchor
             return []
         if ahead == 0 and not self.doubt:
             self.last = f.seq
@@ -125,7 +138,10 @@ class Reassembler(Generic[B]):
             self.dropped += len(self.chain)
             self.chain, self.gap = [], 0
             return []
-        return self._take_chain() if self.chain else []
+        out = self._take_chain() if self.chain else []
+        if out:
+            self.placed, self.behind = out[-1][1], None
+        return out
 
     def anchor(self, missing: int, last: int) -> list[tuple[int, B]]:
         """An anchor: ``missing`` batches are due before it and the next batch follows counter ``last``.
@@ -135,12 +151,13 @@ class Reassembler(Generic[B]):
         """
         out = []
         end = self.gap + len(self.chain)
-        if self.chain and (end == missing or end < missing and not self.doubt):
+        if self.chain and (end == missing or (end < missing < end + SEQ_MODULO and not self.doubt)):
             out = self._take_chain()
         else:
             self.dropped += len(self.chain)
             self.chain, self.gap = [], 0
         self.last, self.doubt, self.unplaced = last % SEQ_MODULO, False, 0
+        self.placed = self.behind = None
         return out
 
 

@@ -29,7 +29,7 @@ import can
 import numpy as np
 
 from hil.algorithms.base import Channel, Compensator, DriveInfo
-from hil.protocol import codec
+from hil.protocol import codec, reassembly
 from hil.protocol.busload import choose_layout
 from hil.protocol.link import Link
 from hil.protocol.reassembly import Reassembler
@@ -122,6 +122,7 @@ class CompensatorLoop:
         self.ramp = Ramp(n)
         self.start = 0
         self.pes_order: Reassembler[codec.PesBatch] = Reassembler()
+        self._passed = 0  # batches placed again at samples already handed on (dropped)
         self.pes_next: int | None = None  # sample index of the next PES batch
         self.pes_received = 0  # end of the furthest PES batch placed
         self.status_sample = 0  # pes_next when the last DRIVE_STATUS arrived (the drive's heartbeat)
@@ -222,16 +223,23 @@ class CompensatorLoop:
         return []
 
     def _placed(self, placed: list[tuple[int, codec.PesBatch]]) -> list[tuple[int, np.ndarray]]:
-        self.counters.pes_dropped, self.counters.pes_reordered = self.pes_order.dropped, self.pes_order.reordered
-        return [self._at(f, skipped) for skipped, f in placed]
+        out = [got for skipped, f in placed if (got := self._at(f, skipped)) is not None]
+        self.counters.pes_dropped = self.pes_order.dropped + self._passed
+        self.counters.pes_reordered = self.pes_order.reordered
+        return out
 
     def _place(self, f: codec.PesBatch) -> list[tuple[int, np.ndarray]]:
         """Place a PES batch by its counter (:class:`~hil.protocol.reassembly.Reassembler`)."""
         return self._placed(self.pes_order.feed(f))
 
-    def _at(self, f: codec.PesBatch, skipped: int) -> tuple[int, np.ndarray]:
-        """Accept batch ``f`` after ``skipped`` missing ones."""
+    def _at(self, f: codec.PesBatch, skipped: int) -> tuple[int, np.ndarray] | None:
+        """Accept batch ``f`` after ``skipped`` missing ones (None: its samples were handed on already,
+        before a late DRIVE_SYNC moved the anchor back)."""
         k = self.pes_next + skipped * self.batch
+        if k < self.pes_received:
+            self.pes_next = k + self.batch
+            self._passed += 1
+            return None
         self._lost_before(k)
         self.pes_next = k + self.batch
         self.pes_received = max(self.pes_received, self.pes_next)
@@ -243,14 +251,19 @@ class CompensatorLoop:
         return self._placed(self.pes_order.release())
 
     def _lost_before(self, k: int) -> None:
-        """Count the batches skipped before sample ``k`` that never arrived."""
+        """Count the batches skipped before sample ``k`` that were never placed (lost, or dropped)."""
         self.counters.pes_lost += max(0, k - max(self.pes_next, self.pes_received)) // self.batch
 
     def _sync(self, sample: int) -> list[tuple[int, np.ndarray]]:
         """DRIVE_SYNC: the next PES batch starts at ``sample``; anchor the sequence counter there.
 
-        A waiting chain of batches is placed if it ends there, else its counter was corrupted (dropped).
+        A waiting chain of batches is placed if it ends there (or before it: the rest was lost),
+        else its counter was corrupted (dropped). A DRIVE_SYNC behind the batches already placed by up
+        to ``REORDER_DEPTH`` batches came late and is ignored.
         """
+        behind = -1 if self.pes_next is None else self.pes_next - sample
+        if 0 < behind <= reassembly.REORDER_DEPTH * self.batch:
+            return []  # overtaken by the PES batches it announces (on a real bus PES wins arbitration)
         missing = -1 if self.pes_next is None else (sample - self.pes_next) // self.batch
         out = self._placed(self.pes_order.anchor(missing, sample // self.batch - 1))
         if self.pes_next is None or sample < self.pes_received - self.info.sectors:  # first, or a restart
