@@ -76,7 +76,7 @@ def test_corrupted_pes_frames_are_rejected(reference_drive, kind):
         # a contradicted counter also costs the batches waiting behind it: 7.7 % more dropped than corrupted
         # over 4e5 simulated batches at 2 % (tests/test_reassembly.py's stream); 15 % bounds it here
         assert -0.15 * row["injected"] <= row["injected"] - row["detected"] <= 0.05 * LOOKAHEAD_BATCHES + 3
-        # two corrupted counters in a row that agree may pass: 6e-5 of batches, ~0.2 expected in 3600
+        # two corrupted counters in a row that agree may pass: 8e-5 of batches, ~0.3 expected in 3600
         assert row["misplaced"] <= 2
     else:
         assert 0 <= row["injected"] - row["detected"] <= 0.05 * LOOKAHEAD_BATCHES + 3
