@@ -43,7 +43,7 @@ from dataclasses import dataclass, field, fields
 from hil.algorithms.base import ParameterError
 from hil.protocol import codec
 
-from .ports import read_chunk
+from .ports import read_chunk, split_messages
 
 UP, DOWN = "up", "down"
 KINDS = ("loss", "duplicate", "reorder", "corrupt_seq", "corrupt_length", "corrupt_id", "stall")
@@ -277,16 +277,9 @@ class FaultProxy:
     # ---- messages ----------------------------------------------------------------------------
     def _feed(self, direction: str, stream: _Stream, data: bytes, now: float) -> None:
         """Parse complete messages; queue what this chunk becomes after the faults, as one write."""
-        stream.buf += data
+        messages, stream.buf, _ = split_messages(stream.buf + data)
         out: list[bytes] = []
-        while True:
-            start = stream.buf.find(b"<")
-            end = stream.buf.find(b">", start + 1)
-            if start < 0 or end < 0:
-                if start < 0:
-                    stream.buf = b""
-                break
-            msg, stream.buf = stream.buf[start:end + 1], stream.buf[end + 1:]
+        for msg in messages:
             frame = _parse(direction, msg)
             if frame is None:
                 out.append(msg)  # handshake or anything else: untouched

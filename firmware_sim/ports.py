@@ -52,6 +52,22 @@ def read_chunk(sock: socket.socket) -> bytes:
         return b""
 
 
+def split_messages(buf: bytes, limit: int = 4096) -> tuple[list[bytes], bytes, bool]:
+    """The complete ``< ... >`` socketcand messages in ``buf``, the rest (kept for more data), and
+    whether an unterminated message ran past ``limit`` bytes (garbage: discarded). Text outside
+    messages is discarded."""
+    messages: list[bytes] = []
+    while True:
+        start = buf.find(b"<")
+        end = buf.find(b">", start + 1)
+        if start < 0:
+            return messages, b"", False
+        if end < 0:
+            return (messages, b"", True) if len(buf) - start > limit else (messages, buf, False)
+        messages.append(buf[start:end + 1])
+        buf = buf[end + 1:]
+
+
 class _Client:
     def __init__(self, sock: socket.socket):
         self.sock = sock
@@ -138,17 +154,9 @@ class SocketcandServer(Port):
 
     def _parse(self, c: _Client) -> list[Frame]:
         frames: list[Frame] = []
-        while True:
-            start = c.buf.find(b"<")
-            end = c.buf.find(b">", start + 1)
-            if start < 0 or end < 0:
-                if start < 0:
-                    c.buf = b""
-                elif len(c.buf) - start > 4096:  # runaway garbage
-                    self.malformed += 1
-                    c.buf = b""
-                return frames
-            msg, c.buf = c.buf[start:end + 1], c.buf[end + 1:]
+        messages, c.buf, overflow = split_messages(c.buf)
+        self.malformed += overflow
+        for msg in messages:
             if c.stage == "open" and msg.startswith(b"< open"):
                 c.sock.sendall(b"< ok >")
                 c.stage = "rawmode"
@@ -163,6 +171,7 @@ class SocketcandServer(Port):
                 frames.append((int(m.group(1), 16), data))
             else:
                 self.malformed += 1
+        return frames
 
     def close(self) -> None:
         for c in list(self.clients):

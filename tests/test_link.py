@@ -143,3 +143,12 @@ def test_socketcand_partial_read_warnings_are_quiet_and_others_pass(caplog):
         assert [r.getMessage() for r in caplog.records] == ["Incomplete message exceeds 200 chars => Discarding"]
     finally:
         logger.removeFilter(flt)
+
+
+def test_socketcand_messages_are_split_and_runaway_garbage_dropped():
+    from firmware_sim.ports import split_messages
+
+    # text outside messages is dropped; an open message is kept for the next chunk (socketcand framing)
+    assert split_messages(b"junk< a >< frame 1 >< b") == ([b"< a >", b"< frame 1 >"], b"< b", False)
+    assert split_messages(b"no message") == ([], b"", False)
+    assert split_messages(b"< " + b"x" * 5000, limit=4096) == ([], b"", True)
