@@ -29,10 +29,10 @@ import can
 import numpy as np
 
 from hil.algorithms.base import Channel, Compensator, DriveInfo
-from hil.protocol import codec, reassembly
+from hil.protocol import codec
 from hil.protocol.busload import choose_layout
 from hil.protocol.link import Link
-from hil.protocol.reassembly import Reassembler
+from hil.protocol.reassembly import REORDER_DEPTH, Reassembler
 
 from .clock import Clock, MonotonicClock
 from .priority import tune_interpreter
@@ -262,7 +262,7 @@ class CompensatorLoop:
         to ``REORDER_DEPTH`` batches came late and is ignored.
         """
         behind = -1 if self.pes_next is None else self.pes_next - sample
-        if 0 < behind <= reassembly.REORDER_DEPTH * self.batch:
+        if 0 < behind <= REORDER_DEPTH * self.batch:
             return []  # overtaken by the PES batches it announces (on a real bus PES wins arbitration)
         missing = -1 if self.pes_next is None else (sample - self.pes_next) // self.batch
         out = self._placed(self.pes_order.anchor(missing, sample // self.batch - 1))
