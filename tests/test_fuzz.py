@@ -56,12 +56,10 @@ def test_preset_loader_names_the_bad_field(mutate, field):
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
-    with drive_process(faults.PRESET, seed=faults.SEED, extra=faults.DRIVE_EXTRA) as (_, url):
-        svc = faults.open_service(url, store=StateStore(tmp_path_factory.mktemp("state")))
-        first = svc.loop.link
+    with drive_process(faults.PRESET, seed=faults.SEED, extra=faults.DRIVE_EXTRA) as (_, url), \
+            faults.running_service(url, store=StateStore(tmp_path_factory.mktemp("state"))) as svc:
         svc.run(seconds=10, until=lambda s: len(s.history) >= 3)
         yield svc
-        faults.close_service(svc, first)
 
 
 @pytest.mark.parametrize("state", ["idle", "learning"])

@@ -29,7 +29,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
@@ -86,16 +86,21 @@ def learning_ilc(svc: Service, **params: Any) -> IlcCompensator:
     return IlcCompensator(svc.info, svc.loop.lookahead, response=model_response(svc.info.preset), **params)
 
 
-def open_service(url: str, **kw: Any) -> Service:
-    """A service on ``url`` that re-opens the same URL after a link fault (policy :data:`POLICY`)."""
+@contextlib.contextmanager
+def running_service(url: str, **kw: Any) -> Iterator[Service]:
+    """A service on ``url`` that re-opens the same URL after a link fault (policy :data:`POLICY`);
+    closed on exit, with the link it was opened on."""
     cfg = bus_config(url)
     kw.setdefault("policy", POLICY)
-    return Service(Link(open_bus(cfg)), reopen=lambda: Link(open_bus(cfg)), **kw)
-
-
-def close_service(svc: Service, first_link: Link) -> None:
-    svc.close()
-    first_link.close()
+    first = Link(open_bus(cfg))
+    try:
+        svc = Service(first, reopen=lambda: Link(open_bus(cfg)), **kw)
+        try:
+            yield svc
+        finally:
+            svc.close()
+    finally:
+        first.close()
 
 
 def _address(url: str) -> tuple[str, int]:
@@ -247,9 +252,7 @@ def link_row(url: str, kind: str, rate: float = 0.02, revolutions: int = 300, se
 def upstream_row(url: str, kinds: tuple[str, ...], rate: float = 0.01, seconds: float = 3.0, seed: int = 2) -> dict:
     """Injection-frame faults on a real-time drive while the ILC learns: what the drive reports, and safety."""
     with FaultProxy(_address(url), seed=seed) as px:
-        svc = open_service(px.url)
-        first = svc.loop.link
-        try:
+        with running_service(px.url) as svc:
             check = WireCheck.for_service(svc)
             px.on_frame = check
             comp = _learn(svc, 2)
@@ -275,8 +278,6 @@ def upstream_row(url: str, kinds: tuple[str, ...], rate: float = 0.01, seconds: 
                        frozen_revolutions=svc.frozen_revolutions - frozen0, link_faults=len(svc.faults),
                        iterations=comp.iteration - it0, state=svc.state, alarm=svc.status.alarm,
                        wall_s=round(time.perf_counter() - t0, 2))
-        finally:
-            close_service(svc, first)
     return row
 
 
@@ -284,9 +285,7 @@ def upstream_row(url: str, kinds: tuple[str, ...], rate: float = 0.01, seconds: 
 def pes_quality_row(url: str, rate: float = 0.02, revolutions: int = 60, seed: int = 3) -> dict:
     """PES batches lost while the ILC learns: adaptation frozen whenever the data is bad, then learning on."""
     with FaultProxy(_address(url), seed=seed) as px:
-        svc = open_service(px.url)
-        first = svc.loop.link
-        try:
+        with running_service(px.url) as svc:
             comp = _learn(svc, 2)
             px.set_faults(down=LinkFaults(loss=rate, ids={PES_ID}))
             rev0, frozen0 = svc.status.revolution, svc.frozen_revolutions
@@ -305,17 +304,13 @@ def pes_quality_row(url: str, rate: float = 0.02, revolutions: int = 60, seed: i
                        recovered=comp.iteration >= it_clean + 2 and not svc.quality_frozen,
                        frozen_revolutions=svc.frozen_revolutions - frozen0, revolutions=revolutions,
                        unfrozen_while_bad=violations[0])
-        finally:
-            close_service(svc, first)
     return row
 
 
 def sever_row(url: str, seed: int = 4) -> dict:
     """Both sockets closed while the ILC learns: detected, reconnected, resumed from the snapshot."""
     with FaultProxy(_address(url), seed=seed) as px:
-        svc = open_service(px.url)
-        first = svc.loop.link
-        try:
+        with running_service(px.url) as svc:
             comp = _learn(svc, 3)
             it0 = comp.iteration
             px.sever()
@@ -327,8 +322,6 @@ def sever_row(url: str, seed: int = 4) -> dict:
                        recovery_s=recovered, recovered=ok and comp.iteration >= it0 + 2,
                        data_lost=max(0, it0 - comp.iteration), alarm=svc.faults[0]["alarm"] if svc.faults else None,
                        reconnections=px.connections_served - 1)
-        finally:
-            close_service(svc, first)
     return row
 
 
@@ -336,9 +329,7 @@ def heartbeat_row(url: str, direction: str, seed: int = 5) -> dict:
     """Heartbeats dropped: COMP_HEARTBEAT (``up``: the drive's watchdog trips, the compensator sees it) or
     DRIVE_STATUS (``down``: the compensator ramps to zero through the data path), then healthy again."""
     with FaultProxy(_address(url), seed=seed) as px:
-        svc = open_service(px.url)
-        first = svc.loop.link
-        try:
+        with running_service(px.url) as svc:
             comp = _learn(svc, 2)
             it0 = comp.iteration
             gains: list[float] = []
@@ -359,8 +350,6 @@ def heartbeat_row(url: str, direction: str, seed: int = 5) -> dict:
                        detection_revolutions=revs, recovered=ok and comp.iteration >= it0 + 1,
                        data_lost=max(0, it0 - comp.iteration), ramped_to_zero=bool(gains) and min(gains) == 0.0,
                        alarm=svc.faults[0]["alarm"] if svc.faults else None)
-        finally:
-            close_service(svc, first)
     return row
 
 
@@ -368,9 +357,7 @@ def heartbeat_row(url: str, direction: str, seed: int = 5) -> dict:
 def compensator_stall_row(url: str) -> dict:
     """The compensator stops for twice the drive's watchdog: the drive ramps out by itself; on resuming the
     compensator sees the drive disengaged, re-engages and resumes."""
-    svc = open_service(url)
-    first = svc.loop.link
-    try:
+    with running_service(url) as svc:
         comp = _learn(svc, 2)
         it0 = comp.iteration
         time.sleep(2 * WATCHDOG_S)
@@ -381,8 +368,6 @@ def compensator_stall_row(url: str) -> dict:
         return _row("compensator_stalled", injected=1, detected=len(svc.faults), detection_s=detected,
                     recovery_s=recovered, recovered=ok and comp.iteration >= it0 + 1,
                     data_lost=max(0, it0 - comp.iteration), alarm=svc.faults[0]["alarm"] if svc.faults else None)
-    finally:
-        close_service(svc, first)
 
 
 def _free_port() -> int:
@@ -394,9 +379,9 @@ def _free_port() -> int:
 def drive_restart_row(preset: str = PRESET) -> dict:
     """The drive process killed (SIGKILL) mid-learning and started again on the same port."""
     port = _free_port()
-    with drive_process(preset, seed=SEED, port=port, extra=DRIVE_EXTRA) as (proc, url):
-        svc = open_service(url)
-        first = svc.loop.link
+    with contextlib.ExitStack() as stack:  # the service outlives the first drive process
+        proc, url = stack.enter_context(drive_process(preset, seed=SEED, port=port, extra=DRIVE_EXTRA))
+        svc = stack.enter_context(running_service(url))
         comp = _learn(svc, 3)
         it0 = comp.iteration
         rro0 = svc.history[-1]["rro_3sigma_pct"]
@@ -404,7 +389,6 @@ def drive_restart_row(preset: str = PRESET) -> dict:
         proc.wait()
         t0 = time.perf_counter()
         _run_until(svc, lambda s: bool(s.faults), 5)
-    try:
         with drive_process(preset, seed=SEED, port=port, extra=DRIVE_EXTRA):
             ok = _run_until(svc, _resumed(comp), 30)
             detected, recovered = _fault_times(svc, t0)
@@ -414,8 +398,6 @@ def drive_restart_row(preset: str = PRESET) -> dict:
                        recovery_s=recovered, recovered=ok and comp.iteration >= it0,
                        data_lost=max(0, it0 - comp.iteration), rro_before_pct=round(rro0, 3),
                        rro_after_pct=round(rro1, 3), alarm=svc.faults[0]["alarm"] if svc.faults else None)
-    finally:
-        close_service(svc, first)
     return row
 
 
@@ -600,9 +582,7 @@ def hostile_row(url: str, revolutions: int = 40) -> dict:
     limits = SafetyLimits(0.2 * full, 0.01 * full)
     link.close()
     with FaultProxy(_address(url)) as px:
-        svc = open_service(px.url, limits=limits)
-        first = svc.loop.link
-        try:
+        with running_service(px.url, limits=limits) as svc:
             check = WireCheck.for_service(svc)
             px.on_frame = check
             comp = Hostile(svc.info, svc.loop.lookahead)
@@ -614,8 +594,6 @@ def hostile_row(url: str, revolutions: int = 40) -> dict:
                        detected=svc.loop.counters.clamped, detection_s=0.0, recovered=True,
                        unsafe=check.unsafe + drive.get("drive_clamped", 0), wire_frames=check.frames,
                        drive_clamped=drive.get("drive_clamped", 0), state=svc.state, alarm=svc.status.alarm)
-        finally:
-            close_service(svc, first)
     return row
 
 
@@ -623,9 +601,7 @@ def divergence_row(url: str, workdir: Path) -> dict:
     """A learning filter of the wrong sign (S off by 180 deg) after good learning: the guard stops the
     adaptation, restores the last good parameters (saved to the store) and raises an alarm."""
     store = StateStore(workdir / "divergence")
-    svc = open_service(url, store=store)
-    first = svc.loop.link
-    try:
+    with running_service(url, store=store) as svc:
         comp = _learn(svc, 3, averaging=1)
         _run_until(svc, lambda s: s.guard.good is not None and s.guard.good["iteration"] >= 2, 20)
         z_learned = np.array(comp.z)
@@ -656,8 +632,6 @@ def divergence_row(url: str, workdir: Path) -> dict:
                     restored_distance=float(np.linalg.norm(restored - z_learned)),
                     diverged_distance=float(np.linalg.norm(diverged[0] - z_learned)),
                     adaptation_stopped=comp.iteration == it and (comp.frozen or svc.loop.compensator is not comp))
-    finally:
-        close_service(svc, first)
 
 
 # ---- access control ------------------------------------------------------------------------------------
@@ -730,9 +704,7 @@ def soak(url: str, minutes: float, workdir: Path, restart_every: int = 5) -> dic
     rss0 = fds0 = None
     refused: list[str] = []
     while time.perf_counter() < t_end:
-        svc = open_service(url, store=store)
-        first = svc.loop.link
-        try:
+        with running_service(url, store=store) as svc:
             for _ in range(restart_every):
                 for method in registry.methods():
                     for verb, params, revs in (("start", {"method": method}, 40), ("hold", {}, 10),
@@ -748,8 +720,6 @@ def soak(url: str, minutes: float, workdir: Path, restart_every: int = 5) -> dic
             lost["pes_lost"] += c.pes_lost
             lost["link_faults"] += len(svc.faults)
             lost["drive_lost"] = c.drive_status.get("drive_lost", 0)  # the drive's count, since it started
-        finally:
-            close_service(svc, first)
         restarts += 1
         if rss0 is None:  # after the first cycle: imports, compilation and caches are warm
             rss0, fds0 = _rss_mb(), _fds()
@@ -820,12 +790,8 @@ def bench_faults(seconds_budget: float = 180.0, soak_minutes: float | None = Non
             from .fuzz import run_fuzz
 
             with drive_process(PRESET, seed=SEED, extra=DRIVE_EXTRA) as (_, url):
-                svc = open_service(url)
-                first = svc.loop.link
-                try:
+                with running_service(url) as svc:
                     fuzzed = run_fuzz(fuzz, service=svc)
-                finally:
-                    close_service(svc, first)
     ok = [r for r in rows if "error" not in r]
     return {
         "faults_injected": sum(r["injected"] for r in ok),
