@@ -267,14 +267,46 @@ def test_router_main_runs_for_seconds_and_accepts_clients(capsys):
     assert f"listening on [\"{endpoint}\"]" in capsys.readouterr().out
 
 
+_SIGNAL_STORM = """
+import signal, threading
+from hil.telemetry.zenoh_config import stop_on_signals
+for _ in range(200):
+    stop = threading.Event()
+    with stop_on_signals(stop):
+        # the signal lands in another thread (as with zenoh's); the main thread takes it at a bytecode
+        kill = threading.Timer(0.0005, lambda: signal.pthread_kill(threading.get_ident(), signal.SIGTERM))
+        kill.start()
+        while not stop.wait(0):  # inside stop.wait the main thread holds stop's lock
+            pass
+        kill.join()
+print("done")
+"""
+
+
+def test_stop_on_signals_never_deadlocks_in_stop_wait():
+    # A handler calling stop.set() deadlocks when it runs inside stop.wait(): 5 of 300 `hil router` SIGTERMs
+    # under load hung so, and this storm hangs the first or second time with such a handler.
+    out = subprocess.run([sys.executable, "-c", _SIGNAL_STORM], capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "done"
+
+
 def test_router_main_stops_on_sigterm():
     endpoint = free_endpoint()
-    code = f"import hil.telemetry.router as r; raise SystemExit(r.router_main(['-l', '{endpoint}']))"
-    with subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True) as proc:
+    code = ("import faulthandler, signal; faulthandler.register(signal.SIGUSR1, all_threads=True); "
+            f"import hil.telemetry.router as r; raise SystemExit(r.router_main(['-l', '{endpoint}']))")
+    with subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True) as proc:
         try:
             assert "listening on" in proc.stdout.readline()  # blocks until the router is up
             proc.send_signal(signal.SIGTERM)
-            assert proc.wait(timeout=10) == 0
+            try:
+                assert proc.wait(timeout=10) == 0
+            except subprocess.TimeoutExpired:
+                proc.send_signal(signal.SIGUSR1)  # where it hangs, for the failure report
+                time.sleep(1.0)
+                proc.kill()
+                pytest.fail(f"router still running 10 s after SIGTERM; its stacks:\n{proc.stderr.read()}")
         finally:
             if proc.poll() is None:
                 proc.kill()

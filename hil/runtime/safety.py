@@ -60,9 +60,11 @@ class Ramp:
 
     def apply(self, values: np.ndarray) -> np.ndarray:
         if self.settled:
-            return values * self.gain
-        sign = 1.0 if self.target > self.gain else -1.0
-        g = self.gain + sign * self.step * np.arange(1, values.size + 1)
-        g = np.minimum(g, self.target) if sign > 0 else np.maximum(g, self.target)
-        self.gain = float(g[-1])
-        return values * g
+            g = self.gain
+        else:
+            sign = 1.0 if self.target > self.gain else -1.0
+            g = self.gain + sign * self.step * np.arange(1, values.size + 1)
+            g = np.minimum(g, self.target) if sign > 0 else np.maximum(g, self.target)
+            self.gain = float(g[-1])
+        with np.errstate(invalid="ignore"):  # inf * 0 is NaN: the limiter replaces every non-finite value
+            return values * g

@@ -17,7 +17,6 @@ import contextlib
 import json
 import sys
 import threading
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -62,11 +61,7 @@ def router_main(args: argparse.Namespace | Sequence[str] | None = None) -> int:
         with stop_on_signals(stop), zenoh.open(config) as session:
             endpoints = config.get_json("listen/endpoints")
             print(f"hil router {session.zid()} listening on {endpoints}", flush=True)
-            t_end = None if args.seconds is None else time.monotonic() + args.seconds
-            # short waits: a signal taken by one of zenoh's threads runs our handler only when the
-            # main thread next runs Python code
-            while not stop.wait(0.2) and (t_end is None or time.monotonic() < t_end):
-                pass
+            stop.wait(args.seconds)
     except zenoh.ZError as exc:
         print(f"hil router: zenoh: {exc}", file=sys.stderr)
         return 1

@@ -118,16 +118,38 @@ def cli_args(
 
 @contextlib.contextmanager
 def stop_on_signals(stop: threading.Event) -> Iterator[threading.Event]:
-    """Set ``stop`` on SIGINT/SIGTERM while in the block (main thread only; else a no-op)."""
+    """Set ``stop`` on SIGINT/SIGTERM while in the block (main thread only; else a no-op).
+
+    The Python-level handler does nothing: it runs in the main thread at an arbitrary bytecode, possibly
+    inside ``stop.wait()`` holding ``stop``'s lock, where ``stop.set()`` deadlocks. The C-level handler
+    writes the signal number to a socket (:func:`signal.set_wakeup_fd`) and a thread reading it sets ``stop``.
+    """
     if threading.current_thread() is not threading.main_thread():
         yield stop
         return
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    signals = (signal.SIGINT, signal.SIGTERM)
+    reader, writer = socket.socketpair()
+    writer.setblocking(False)
+
+    def watch() -> None:
+        while data := reader.recv(64):
+            if any(number in signals for number in data):
+                stop.set()
+
+    watcher = threading.Thread(target=watch, name="stop-on-signals", daemon=True)
+    watcher.start()
+    previous = {sig: signal.signal(sig, lambda *_: None) for sig in signals}
+    previous_fd = signal.set_wakeup_fd(writer.fileno(), warn_on_full_buffer=False)
     try:
         yield stop
     finally:
+        signal.set_wakeup_fd(previous_fd)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        writer.shutdown(socket.SHUT_WR)  # the watcher reads end-of-stream and returns
+        watcher.join()
+        writer.close()
+        reader.close()
 
 
 def with_credentials(config: zenoh.Config, user: str | None = None, password: str | None = None,
