@@ -179,12 +179,12 @@ def test_no_nan_or_out_of_range_injection_reaches_the_drive(drive):
 def test_proxy_severs_at_the_chosen_time_and_serves_again(drive):
     import time
 
-    from hil.protocol.link import Link, bus_config, open_bus
+    from hil.protocol.link import Link
     from hil.runtime.loop import CompensatorLoop, LinkFault
 
     with FaultProxy(faults._address(drive), sever_after_s=0.3) as px:
         t0 = time.perf_counter()
-        link = Link(open_bus(bus_config(px.url)))
+        link = Link.open(px.url)
         loop = CompensatorLoop(link, timeout_s=0.3)
         loop.engage(ZeroInjection(loop.info, loop.lookahead))
         with pytest.raises(LinkFault):
@@ -192,6 +192,6 @@ def test_proxy_severs_at_the_chosen_time_and_serves_again(drive):
         # severed 0.3 s after connecting; detected within the PES timeout (0.3 s) after that
         assert 0.3 <= time.perf_counter() - t0 < 0.3 + 0.3 + 0.3 and px.severed == 1
         link.close()
-        link = Link(open_bus(bus_config(px.url)))  # a new connection is served
+        link = Link.open(px.url)  # a new connection is served
         assert CompensatorLoop(link).info.preset == faults.PRESET
         link.close()

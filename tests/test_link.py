@@ -10,7 +10,7 @@ from firmware_sim.drive import EmulatedDrive
 from hil.algorithms.base import Channel, Compensator, Injection, ZeroInjection
 from hil.bench.harness import drive_process
 from hil.protocol import codec
-from hil.protocol.link import Link, bus_config, open_bus
+from hil.protocol.link import Link, bus_config
 from hil.runtime.loop import CompensatorLoop
 
 
@@ -25,7 +25,7 @@ def _run(loop, comp, samples):
 def test_lockstep_1000_revolutions_zero_lost_and_same_pes_as_in_process(graham):
     n = graham.sectors
     with drive_process("graham2006", seed=5) as (_, url):
-        link = Link(open_bus(bus_config(url)))
+        link = Link.open(url)
         loop = CompensatorLoop(link, lookahead=5 * n)
         got = _run(loop, ZeroInjection(loop.info, loop.lookahead), 1000 * n)
         status = dict(loop.counters.drive_status)
@@ -55,7 +55,7 @@ class _Square(Compensator):
 
 def test_out_of_range_injection_never_reaches_the_drive_and_is_counted():
     with drive_process("graham2006", seed=1) as (_, url):
-        link = Link(open_bus(bus_config(url)))
+        link = Link.open(url)
         loop = CompensatorLoop(link, lookahead=120)
         _run(loop, _Square(loop.info, loop.lookahead), 20 * 120)
         link.close()
@@ -80,7 +80,7 @@ def test_malformed_frames_are_counted_and_rejected_by_the_drive():
             data += s.recv(4096)
         s.close()
         assert proc.poll() is None  # still serving
-        link = Link(open_bus(bus_config(url)))
+        link = Link.open(url)
         loop = CompensatorLoop(link, lookahead=120)
         link.close()
     assert loop.info.preset == "graham2006"
@@ -118,7 +118,7 @@ def test_lockstep_over_vcan(graham):
                              "--link", "socketcan://vcan0", "--seconds", "60"], stdout=subprocess.PIPE, text=True)
     try:
         proc.stdout.readline()
-        link = Link(open_bus(bus_config("socketcan://vcan0")))
+        link = Link.open("socketcan://vcan0")
         loop = CompensatorLoop(link, lookahead=120)
         got = _run(loop, ZeroInjection(loop.info, loop.lookahead), 100 * 120)
         link.close()

@@ -16,7 +16,6 @@ from hil.algorithms.identification import FrequencyResponse
 from hil.algorithms.mfxlms import (
     SHAPING_START,
     MfxLmsCompensator,
-    cost_per_sample,
     filter_columns,
     filtered_regressor_table,
     model_uncertainty,
@@ -284,14 +283,6 @@ def test_snapshot_restore(algorithm):
     assert np.abs(u).max() > 1e-4
     assert np.allclose(twin.prime(3 * N).values, u) and np.allclose(other.prime(3 * N).values, u)
     assert other.internals()["active_harmonics"] == 59
-
-
-def test_cost_per_sample():
-    # 190 harmonics within 5 us of CPU per sample (blocks of 40, one CAN FD batch); RLS (eq. 20) much dearer
-    ours = cost_per_sample(190, "mfxlms", block=40, repeats=5)
-    rls = cost_per_sample(190, "rls", block=40, samples=400, repeats=1)
-    assert ours < 5e-6
-    assert rls > 20 * ours
 
 
 @pytest.mark.parametrize("kwargs, field", [

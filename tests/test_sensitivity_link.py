@@ -9,7 +9,7 @@ from firmware_sim.preset import PRESET_DIR, load_preset
 from hil.algorithms.base import Channel
 from hil.algorithms.identification import ShapedMeasurement
 from hil.bench.harness import drive_process
-from hil.protocol.link import Link, bus_config, open_bus
+from hil.protocol.link import Link
 from hil.runtime.loop import CompensatorLoop
 
 
@@ -33,7 +33,7 @@ def test_multisine_through_the_link_matches_exact_s(tmp_path):
     # as 1 / sqrt(128) (per estimate 4-5 % at harmonics 1-5, 0.25 % above harmonic 20).
     path = _quiet_preset(tmp_path)
     with drive_process(str(path), seed=1) as (_, url):
-        link = Link(open_bus(bus_config(url)))
+        link = Link.open(url)
         loop = CompensatorLoop(link, lookahead=120)
         full = loop.info.full_scale(Channel.REF)
         meas = ShapedMeasurement(loop.info, loop.lookahead, Channel.REF, amplitude=full, first_revolutions=1,

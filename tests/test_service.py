@@ -1,5 +1,6 @@
 """The compensator service across processes: states, ramps, refusals, telemetry, persistence, recording."""
 
+import contextlib
 import json
 import queue
 import time
@@ -12,10 +13,11 @@ from hil.algorithms.base import Channel
 from hil.bench.harness import drive_process
 from hil.commands.client import send_command
 from hil.commands.server import CommandServer
-from hil.protocol.link import Link, bus_config, open_bus
+from hil.protocol.link import Link
+from hil.runtime.loop import request_info
 from hil.runtime.persistence import StateStore
 from hil.runtime.recording import Recorder
-from hil.runtime.service import Service
+from hil.runtime.service import running_service
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.zenoh_config import free_endpoint, session_config
 
@@ -32,12 +34,15 @@ def drive():
         yield url
 
 
-def _service(url, **kw):
-    return Service(Link(open_bus(bus_config(url))), **kw)
+@pytest.fixture()
+def service(drive):
+    """``service(**kw)``: a service on the drive; each one is closed, with its link, at teardown."""
+    with contextlib.ExitStack() as stack:
+        yield lambda **kw: stack.enter_context(running_service(drive, **kw))
 
 
-def test_start_hold_resume_stop_states_and_ramps(drive):
-    svc = _service(drive)
+def test_start_hold_resume_stop_states_and_ramps(service):
+    svc = service()
     sent = []
     svc.loop.on_injection = lambda k, ch, v: sent.append((k, ch, v.copy()))
     _until_rev(svc, 10)
@@ -81,8 +86,8 @@ def test_start_hold_resume_stop_states_and_ramps(drive):
     ("resume", {}, "state"),
     ("hold", {}, "state"),
 ])
-def test_refused_commands_name_the_field_and_change_nothing(drive, verb, params, field):
-    svc = _service(drive)
+def test_refused_commands_name_the_field_and_change_nothing(service, verb, params, field):
+    svc = service()
     _until_rev(svc, 3)
     before = (svc.state, svc.loop.compensator, svc.loop.ramp.target)
     reply = svc.request(verb, params)
@@ -91,9 +96,9 @@ def test_refused_commands_name_the_field_and_change_nothing(drive, verb, params,
     svc.close()
 
 
-def test_restart_restores_the_learned_table(drive, tmp_path):
+def test_restart_restores_the_learned_table(service, tmp_path):
     store = StateStore(tmp_path / "state")
-    svc = _service(drive, store=store)
+    svc = service(store=store)
     _until_rev(svc, 5)
     svc.request("start", {"method": "ilc"})
     _until_rev(svc, 300)
@@ -103,7 +108,7 @@ def test_restart_restores_the_learned_table(drive, tmp_path):
     _until_rev(svc, 310)
     svc.close()
     # a new service process side: the saved table comes back and the repeatable PES is low at once
-    svc2 = _service(drive, store=store)
+    svc2 = service(store=store)
     svc2.run(seconds=10, until=lambda s: s.status.revolution > 0)
     start = svc2.status.revolution
     assert svc2.request("start", {"method": "ilc"})["restored"] is True
@@ -114,7 +119,7 @@ def test_restart_restores_the_learned_table(drive, tmp_path):
     assert after["rro_3sigma_pct"] < max(2 * learned, 0.2 * baseline)
 
 
-def test_zenoh_stats_commands_and_recording(drive, tmp_path):
+def test_zenoh_stats_commands_and_recording(drive, service, tmp_path):
     ep = free_endpoint()
     with zenoh.open(session_config("peer", listen=[ep])) as service_session, \
             zenoh.open(session_config("peer", connect=[ep])) as plain:
@@ -124,7 +129,7 @@ def test_zenoh_stats_commands_and_recording(drive, tmp_path):
         pub = TelemetryPublisher(service_session, "lab", "d7")
         cmds = CommandServer(service_session, "lab", "d7", ("ilc",))
         rec = Recorder(tmp_path / "run", {"test": True}, _service_info(drive))
-        svc = _service(drive, station="lab", drive="d7", publisher=pub, commands=cmds, recorder=rec)
+        svc = service(station="lab", drive="d7", publisher=pub, commands=cmds, recorder=rec)
         replies = []
 
         def ask():
@@ -149,16 +154,11 @@ def test_zenoh_stats_commands_and_recording(drive, tmp_path):
 
 
 def _service_info(url):
-    from hil.runtime.loop import request_info
-
-    link = Link(open_bus(bus_config(url)))
-    try:
+    with Link.open(url) as link:
         return request_info(link)[0]
-    finally:
-        link.close()
 
 
-def test_a_stalled_subscriber_never_holds_the_loop(drive):
+def test_a_stalled_subscriber_never_holds_the_loop(service):
     # a subscriber whose callback blocks (here: forever, on an event) must not slow the service's loop:
     # the publisher queues and drops; the loop's per-revolution telemetry time stays far below the
     # look-ahead slack (one revolution = 14.3 ms at 8.4 kHz), so it cannot make an injection late
@@ -171,7 +171,7 @@ def test_a_stalled_subscriber_never_holds_the_loop(drive):
         sub = slow.declare_subscriber("hil/**", lambda s: gate.wait(30))
         time.sleep(0.5)
         pub = TelemetryPublisher(service_session, "lab", "d9", queue_size=16)
-        svc = _service(drive, station="lab", drive="d9", publisher=pub)
+        svc = service(station="lab", drive="d9", publisher=pub)
         svc.request("start", {"method": "ilc"})
         _until_rev(svc, 300)
         worst = svc.telemetry_max_s

@@ -104,7 +104,7 @@ def _theory(p: Preset, model: DriveModel, designs: dict, lookahead: int) -> dict
 
 def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_priority: int) -> dict:
     """``seconds`` of real time against the drive: its own late count over the samples engaged."""
-    from hil.protocol.link import Link, bus_config, open_bus
+    from hil.protocol.link import Link
     from hil.runtime.loop import CompensatorLoop
     from hil.runtime.priority import raise_priority, restore_priority
 
@@ -113,7 +113,7 @@ def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_p
     extra = ("--rt-priority", str(rt_priority)) if rt_priority else ()
     with drive_process(preset, "realtime", seed=seed, seconds=seconds + 60, extra=extra) as (_, url):
         sched = raise_priority(rt_priority)
-        link = Link(open_bus(bus_config(url)))
+        link = Link.open(url)
         try:
             loop = CompensatorLoop(link, lookahead=lookahead)
             comp = make(loop.info, loop.lookahead)

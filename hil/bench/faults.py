@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import gc
 import json
 import logging
@@ -29,7 +30,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
@@ -47,8 +48,9 @@ from hil.algorithms.base import Channel, Compensator, Injection, ZeroInjection
 from hil.algorithms.identification import FrequencyResponse, all_harmonics
 from hil.algorithms.ilc import IlcCompensator
 from hil.protocol import codec
-from hil.protocol.link import Link, bus_config, open_bus
-from hil.runtime.loop import CompensatorLoop
+from hil.protocol.link import Link
+from hil.runtime import service
+from hil.runtime.loop import CompensatorLoop, request_info
 from hil.runtime.persistence import StateStore
 from hil.runtime.recording import load_run
 from hil.runtime.safety import SafetyLimits
@@ -86,21 +88,8 @@ def learning_ilc(svc: Service, **params: Any) -> IlcCompensator:
     return IlcCompensator(svc.info, svc.loop.lookahead, response=model_response(svc.info.preset), **params)
 
 
-@contextlib.contextmanager
-def running_service(url: str, **kw: Any) -> Iterator[Service]:
-    """A service on ``url`` that re-opens the same URL after a link fault (policy :data:`POLICY`);
-    closed on exit, with the link it was opened on."""
-    cfg = bus_config(url)
-    kw.setdefault("policy", POLICY)
-    first = Link(open_bus(cfg))
-    try:
-        svc = Service(first, reopen=lambda: Link(open_bus(cfg)), **kw)
-        try:
-            yield svc
-        finally:
-            svc.close()
-    finally:
-        first.close()
+#: :func:`hil.runtime.service.running_service` with the bench's fault policy
+running_service = functools.partial(service.running_service, policy=POLICY)
 
 
 def _address(url: str) -> tuple[str, int]:
@@ -212,7 +201,7 @@ def link_row(url: str, kind: str, rate: float = 0.02, revolutions: int = 300, se
     """
     reference = reference or Reference()
     with FaultProxy(_address(url), seed=seed) as px:
-        link = Link(open_bus(bus_config(px.url)))
+        link = Link.open(px.url)
         try:
             loop = CompensatorLoop(link, lookahead=5 * load_preset(PRESET).sectors, timeout_s=POLICY.timeout_s)
             n = loop.info.sectors
@@ -428,11 +417,8 @@ def compensator_kill_row(url: str, workdir: Path, seconds: float = 1.5) -> dict:
     """
     state_dir, record_dir = workdir / "state", workdir / "runs"
     store = StateStore(state_dir)
-    link = Link(open_bus(bus_config(url)))
-    try:
-        info = CompensatorLoop(link).info
-    finally:
-        link.close()
+    with Link.open(url) as link:
+        info = request_info(link)[0]
     seed_comp = IlcCompensator(info, info.sectors, response=model_response(info.preset))
     store.save("local-d0", info, "ilc", seed_comp.snapshot())
     log = workdir / "hil-run.log"
@@ -576,11 +562,9 @@ class Hostile(Compensator):
 def hostile_row(url: str, revolutions: int = 40) -> dict:
     """NaN/inf/out-of-range injections: the safety limits (amplitude 20 %, slew 1 % of full scale per sample)
     cut them; nothing beyond the limits reaches the drive (checked on the wire and by the drive)."""
-    link = Link(open_bus(bus_config(url)))
-    info = CompensatorLoop(link).info
-    full = info.dac_full_scale
+    with Link.open(url) as link:
+        full = request_info(link)[0].dac_full_scale
     limits = SafetyLimits(0.2 * full, 0.01 * full)
-    link.close()
     with FaultProxy(_address(url)) as px:
         with running_service(px.url, limits=limits) as svc:
             check = WireCheck.for_service(svc)

@@ -46,7 +46,7 @@ def lockstep_run(preset: str, make_compensator, revolutions: int, lookahead: int
     """
     import numpy as np
 
-    from hil.protocol.link import Link, bus_config, open_bus
+    from hil.protocol.link import Link
     from hil.runtime.loop import CompensatorLoop
 
     from .stats import RevolutionAccumulator
@@ -54,7 +54,7 @@ def lockstep_run(preset: str, make_compensator, revolutions: int, lookahead: int
     extra = (*extra, "--plant-index", str(plant_index)) if plant_index else extra
     rows = []
     with drive_process(preset, "lockstep", seed=seed, extra=extra) as (_, url):
-        link = Link(open_bus(bus_config(url)))
+        link = Link.open(url)
         try:
             loop = CompensatorLoop(link, lookahead=lookahead)
             comp = make_compensator(loop.info, loop.lookahead)

@@ -28,7 +28,7 @@ from hil.algorithms.base import Channel, ParameterError, ZeroInjection
 from hil.algorithms.identification import all_harmonics
 from hil.algorithms.ilc import IlcCompensator
 from hil.protocol.codec import quantise
-from hil.protocol.link import Link, bus_config, open_bus
+from hil.protocol.link import Link
 from hil.runtime.loop import CompensatorLoop
 
 from .harness import drive_process
@@ -90,7 +90,7 @@ def bench_ilc(preset: str = "graham2006", iterations: int = 6, seed: int = 1, pl
     tables: dict[int, np.ndarray] = {0: np.zeros(n)}
     gammas: dict[int, float] = {0: 0.0}
     with drive_process(preset, "lockstep", seed=seed, extra=extra) as (_, url):
-        link = Link(open_bus(bus_config(url)))
+        link = Link.open(url)
         loop = CompensatorLoop(link, lookahead=n)
         acc = RevolutionAccumulator(n, window=1)
         info = loop.info

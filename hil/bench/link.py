@@ -14,7 +14,7 @@ import time
 from firmware_sim.preset import load_preset
 from hil.algorithms.base import Channel, ZeroInjection
 from hil.protocol.busload import busload, choose_layout
-from hil.protocol.link import Link, bus_config, open_bus
+from hil.protocol.link import Link
 from hil.runtime.loop import CompensatorLoop, LinkFault
 from hil.runtime.priority import raise_priority, restore_priority
 
@@ -29,7 +29,7 @@ def _progress(msg: str) -> None:
 
 
 def _engaged_run(url: str, lookahead: int, revolutions: int | None, seconds: float | None) -> dict:
-    link = Link(open_bus(bus_config(url)))
+    link = Link.open(url)
     try:
         loop = CompensatorLoop(link, lookahead=lookahead)
         n = loop.info.sectors

@@ -16,8 +16,7 @@ import time
 import zenoh
 
 from hil.commands.server import CommandServer
-from hil.protocol.link import Link, bus_config, open_bus
-from hil.runtime.service import Service
+from hil.runtime.service import running_service
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.zenoh_config import free_endpoint, session_config
 
@@ -49,19 +48,18 @@ def _run(seconds: float, subscriber_stall: float | None, preset: str) -> dict:
                 sub.stdout.readline()
             pub = TelemetryPublisher(session, "bench", "d0") if session else None
             cmds = CommandServer(session, "bench", "d0", ("ilc",)) if session else None
-            svc = Service(Link(open_bus(bus_config(url))), "bench", "d0", pub, cmds)
-            svc.request("start", {"method": "ilc"})
-            t_end = time.perf_counter() + seconds
-            svc.run(until=lambda s: time.perf_counter() > t_end)
-            time.sleep(0.1)
-            svc.run(seconds=0.2)
-            st = svc.loop.counters.drive_status
-            revs = max(len(svc.history), 1)
-            out = {"revolutions": len(svc.history), "drive_late_samples": st.get("drive_late", 0),
-                   "telemetry_us_per_revolution": round(svc.telemetry_s / revs * 1e6, 1),
-                   "telemetry_dropped": getattr(pub, "dropped", 0), "lookahead_samples": svc.loop.lookahead}
-            svc.close()
-            return out
+            with running_service(url, station="bench", drive="d0", publisher=pub, commands=cmds) as svc:
+                svc.request("start", {"method": "ilc"})
+                t_end = time.perf_counter() + seconds
+                svc.run(until=lambda s: time.perf_counter() > t_end)
+                time.sleep(0.1)
+                svc.run(seconds=0.2)
+                st = svc.loop.counters.drive_status
+                revs = max(len(svc.history), 1)
+                out = {"revolutions": len(svc.history), "drive_late_samples": st.get("drive_late", 0),
+                       "telemetry_us_per_revolution": round(svc.telemetry_s / revs * 1e6, 1),
+                       "telemetry_dropped": getattr(pub, "dropped", 0), "lookahead_samples": svc.loop.lookahead}
+                return out
         finally:
             if sub is not None and sub.poll() is None:
                 sub.terminate()

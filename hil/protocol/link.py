@@ -74,6 +74,17 @@ class Link:
         self.bus = bus
         self.counters = LinkCounters()
 
+    @classmethod
+    def open(cls, link: str | None = None, **overrides: Any) -> Link:
+        """A link on the bus that :func:`bus_config` configures from ``link`` and ``overrides``."""
+        return cls(open_bus(bus_config(link, **overrides)))
+
+    def __enter__(self) -> Link:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def send(self, frame: Any, fd: bool = False) -> None:
         arb, data = codec.encode(frame, fd=fd)
         self.send_raw([(arb, data)])

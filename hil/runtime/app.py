@@ -22,13 +22,12 @@ import zenoh
 
 from hil.algorithms import registry
 from hil.commands.server import CommandServer
-from hil.protocol.link import Link, bus_config, open_bus
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.zenoh_config import add_zenoh_args, config_from_args, stop_on_signals
 
 from .persistence import StateStore
 from .recording import Recorder
-from .service import Service
+from .service import running_service
 
 
 def add_run_args(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -52,26 +51,18 @@ def add_run_args(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
 @contextlib.contextmanager
 def open_service(args: argparse.Namespace, session: zenoh.Session | None, progress: bool = True):
     """Link, telemetry, commands, state store and recorder around one :class:`Service`."""
-    cfg = bus_config(args.link)
-    link = Link(open_bus(cfg))
-    publisher = commands = recorder = None
-    try:
-        if session is not None:
-            publisher = TelemetryPublisher(session, args.station, args.drive)
-            commands = CommandServer(session, args.station, args.drive, registry.methods())
-        store = StateStore(args.state_dir) if args.state_dir else None
-        svc = Service(link, args.station, args.drive, publisher, commands, store, None, args.lookahead,
-                      progress=progress, reopen=lambda: Link(open_bus(cfg)))  # reconnect after a link fault
+    publisher = commands = None
+    if session is not None:
+        publisher = TelemetryPublisher(session, args.station, args.drive)
+        commands = CommandServer(session, args.station, args.drive, registry.methods())
+    store = StateStore(args.state_dir) if args.state_dir else None
+    with running_service(args.link, station=args.station, drive=args.drive, publisher=publisher,
+                         commands=commands, store=store, lookahead=args.lookahead, progress=progress) as svc:
         if args.record_dir:
             run_dir = Path(args.record_dir) / f"{args.station}-{args.drive}-{time.strftime('%Y%m%d-%H%M%S')}"
-            recorder = Recorder(run_dir, {"args": {k: v for k, v in vars(args).items() if _plain(v)}},
-                                svc.info)
-            svc.recorder = recorder
+            svc.recorder = Recorder(run_dir, {"args": {k: v for k, v in vars(args).items() if _plain(v)}},
+                                    svc.info)
         yield svc
-    finally:
-        if "svc" in locals():
-            svc.close()
-        link.close()
 
 
 def _plain(v) -> bool:

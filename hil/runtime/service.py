@@ -32,7 +32,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -657,7 +657,9 @@ class Service:
         return done or self._stop_now
 
     def close(self) -> None:
-        """Ramp out, save, disengage, flush telemetry and recording."""
+        """Ramp out, save, disengage, flush telemetry and recording (once; a second call does nothing)."""
+        if self._closing:
+            return
         if self._autosaver is not None:
             self._autosaver.close()
         self._try_save()
@@ -677,3 +679,18 @@ class Service:
             self.publisher.close()
         if self.recorder is not None:
             self.recorder.close()
+
+
+@contextlib.contextmanager
+def running_service(url: str | None, **kw: Any) -> Iterator[Service]:
+    """A :class:`Service` on the bus at ``url`` (see :func:`~hil.protocol.link.bus_config`) that re-opens
+    the same URL after a link fault; closed on exit, with the link it was opened on.
+
+    ``kw`` are :class:`Service`'s keyword arguments (not ``reopen``).
+    """
+    with Link.open(url) as first:
+        svc = Service(first, reopen=lambda: Link.open(url), **kw)
+        try:
+            yield svc
+        finally:
+            svc.close()
