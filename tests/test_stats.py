@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from hil.algorithms.base import ParameterError
-from hil.bench.stats import (
+from hil.algorithms.stats import (
     RevolutionAccumulator,
     harmonic_amplitudes,
     nonrepeatable,

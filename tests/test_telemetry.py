@@ -115,7 +115,7 @@ def test_keys():
 def test_json_is_strict():
     message = {"rro_3sigma_pct": float("nan"), "x": np.float32(1.5), "v": np.array([1.0, np.inf]),
                "n": np.int64(3)}
-    # NaN is not JSON: the estimators of hil.bench.stats give NaN before enough revolutions
+    # NaN is not JSON: the estimators of hil.algorithms.stats give NaN before enough revolutions
     assert json.loads(to_json(message)) == {"rro_3sigma_pct": None, "x": 1.5, "v": [1.0, None], "n": 3}
 
 

@@ -37,10 +37,10 @@ from firmware_sim.preset import Preset, load_preset
 from hil.algorithms.arc import ArcCompensator, wiener_q
 from hil.algorithms.base import ZeroInjection
 from hil.algorithms.repetitive import loop_margins, margin_grid, minimum_variance_floor, plant_from_model
+from hil.algorithms.stats import pes_stats
 from hil.runtime.loop import LinkFault
 
 from .harness import drive_process, lockstep_run
-from .stats import pes_stats
 
 PERIODS = {"one_period": (78,), "two_period": (78, 134), "three_period": (78, 134, 23)}
 PAPER = {"margin_weight": 0.0}  # eq. (28) alone
@@ -104,11 +104,10 @@ def _theory(p: Preset, model: DriveModel, designs: dict, lookahead: int) -> dict
 
 def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_priority: int) -> dict:
     """``seconds`` of real time against the drive: its own late count over the samples engaged."""
+    from hil.algorithms.stats import RevolutionAccumulator
     from hil.protocol.link import Link
     from hil.runtime.loop import CompensatorLoop
     from hil.runtime.priority import raise_priority, restore_priority
-
-    from .stats import RevolutionAccumulator
 
     extra = ("--rt-priority", str(rt_priority)) if rt_priority else ()
     with drive_process(preset, "realtime", seed=seed, seconds=seconds + 60, extra=extra) as (_, url):

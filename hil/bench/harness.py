@@ -46,10 +46,9 @@ def lockstep_run(preset: str, make_compensator, revolutions: int, lookahead: int
     """
     import numpy as np
 
+    from hil.algorithms.stats import RevolutionAccumulator
     from hil.protocol.link import Link
     from hil.runtime.loop import CompensatorLoop
-
-    from .stats import RevolutionAccumulator
 
     extra = (*extra, "--plant-index", str(plant_index)) if plant_index else extra
     rows = []

@@ -4,7 +4,7 @@ The drive runs in its own process; the compensator measures S through the REF
 channel (two-pass shaped multisine), designs the learning filter (eqs. 15, 17-18,
 robust check 22/24) and learns with ``gamma_i`` decreasing over ``averaging``
 iterations. Each table's PES is split into RRO/NRRO over its own revolutions
-(:func:`~hil.bench.stats.pes_stats`); the last table is then frozen and measured over
+(:func:`~hil.algorithms.stats.pes_stats`); the last table is then frozen and measured over
 ``verify_revolutions``. Every figure is in percent of track pitch and is set beside:
 
 - the floor: the same drive, same noise seed, repeatable content off, over the same
@@ -27,12 +27,12 @@ from firmware_sim.preset import load_preset
 from hil.algorithms.base import Channel, ParameterError, ZeroInjection
 from hil.algorithms.identification import all_harmonics
 from hil.algorithms.ilc import IlcCompensator
+from hil.algorithms.stats import RevolutionAccumulator, pes_stats, three_sigma_pct
 from hil.protocol.codec import quantise
 from hil.protocol.link import Link
 from hil.runtime.loop import CompensatorLoop
 
 from .harness import drive_process
-from .stats import RevolutionAccumulator, pes_stats, three_sigma_pct
 
 SETTLE_REVOLUTIONS = 2  # revolutions skipped after engaging
 TARGET_ITERATION = 4  # the targets are read after this many iterations

@@ -20,7 +20,7 @@ import numpy as np
 from matplotlib.figure import Figure  # no pyplot: no global backend, no screen
 
 from hil.algorithms.ilc import IlcCompensator, learning_filter_response
-from hil.bench.stats import harmonic_amplitudes
+from hil.algorithms.stats import harmonic_amplitudes
 
 
 def _convergence(path: Path, ilc: IlcCompensator, exact: np.ndarray | None) -> None:

@@ -51,10 +51,10 @@ from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
 from hil.algorithms.base import ZeroInjection
 from hil.algorithms.mfxlms import HarmonicGroup, MfxLmsCompensator, cost_per_sample, robust_step_weights
+from hil.algorithms.stats import three_sigma_pct
 from hil.runtime.loop import LinkFault
 
 from .harness import lockstep_run
-from .stats import three_sigma_pct
 
 TARGET = 1.15  # worst plant's 3-sigma over its floor (the target)
 SETTLE = 30  # revolutions allowed to reach TARGET, from the start and from the profile switch

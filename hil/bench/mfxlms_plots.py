@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure  # no pyplot: no global backend, no screen
 
-from .stats import harmonic_amplitudes
+from hil.algorithms.stats import harmonic_amplitudes
 
 #: revolutions of each spectrum of Fig. 7 (the last ones before the switch)
 SPECTRUM_REVOLUTIONS = 10

@@ -3,9 +3,9 @@
 Figures, each written only when the run holds what it needs:
 
 - ``three_sigma.png``: PES 3-sigma of each revolution, and RRO / NRRO 3-sigma over a running
-  window of the last ``window`` revolutions (:func:`hil.bench.stats.pes_stats`);
+  window of the last ``window`` revolutions (:func:`hil.algorithms.stats.pes_stats`);
 - ``spectrum.png``: harmonic amplitudes of the repeatable PES of the first and the last
-  ``window`` revolutions (:func:`hil.bench.stats.harmonic_amplitudes`);
+  ``window`` revolutions (:func:`hil.algorithms.stats.harmonic_amplitudes`);
 - ``internals.png``: every numeric field of ``internals`` in the ``stats`` telemetry events,
   against ``revolution`` when the event has one, else against time since the start.
 
@@ -23,7 +23,7 @@ import numpy as np
 from matplotlib.figure import Figure  # no pyplot: no global backend, no screen
 
 from hil.algorithms.base import ParameterError
-from hil.bench.stats import RevolutionAccumulator, harmonic_amplitudes, pes_stats, three_sigma_pct
+from hil.algorithms.stats import RevolutionAccumulator, harmonic_amplitudes, pes_stats, three_sigma_pct
 from hil.runtime.recording import load_run
 
 #: most points drawn per curve of three_sigma.png (revolutions are subsampled beyond it)

@@ -6,8 +6,7 @@ import numpy as np
 
 from firmware_sim.drive import EmulatedDrive
 from firmware_sim.preset import load_preset
-
-from .stats import pes_stats
+from hil.algorithms.stats import pes_stats
 
 
 def floor_pes_3sigma_pct(preset: str, seed: int, last_revolution: int, revolutions: int = 16) -> float:

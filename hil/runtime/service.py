@@ -41,7 +41,7 @@ import numpy as np
 
 from hil.algorithms import registry
 from hil.algorithms.base import Channel, Compensator, ParameterError, ZeroInjection
-from hil.bench.stats import RevolutionAccumulator, harmonic_amplitudes, three_sigma_pct
+from hil.algorithms.stats import RevolutionAccumulator, harmonic_amplitudes, three_sigma_pct
 from hil.commands.protocol import VERBS, CommandError, make_reply
 from hil.protocol.link import Link
 
