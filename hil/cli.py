@@ -35,7 +35,8 @@ def _print(result: dict, as_json: bool) -> int:
 def _bench_link(args: argparse.Namespace) -> int:
     from hil.bench.link import bench_link
 
-    return _print(bench_link(args.preset, args.seconds, args.revolutions, args.rt_priority), args.json)
+    return _print(bench_link(args.preset, args.seconds, args.revolutions, args.rt_priority,
+                             args.realtime_lookahead), args.json)
 
 
 def _bench_ilc(args: argparse.Namespace) -> int:
@@ -128,6 +129,8 @@ def _parser() -> argparse.ArgumentParser:
     bl.add_argument("--seconds", type=float, default=60.0, help="real-time run length")
     bl.add_argument("--revolutions", type=int, default=2000, help="lockstep run length")
     bl.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority of the real-time run (0: off)")
+    bl.add_argument("--realtime-lookahead", type=int, default=None,
+                    help="the real-time run's look-ahead [samples] (default one revolution)")
     bl.set_defaults(func=_bench_link)
     bi = bsub.add_parser("ilc", help="iterative learning of the DCRS (Graham & de Callafon 2006)")
     bi.add_argument("--preset", default="graham2006")

@@ -184,14 +184,12 @@ def test_proxy_severs_at_the_chosen_time_and_serves_again(drive):
 
     with FaultProxy(faults._address(drive), sever_after_s=0.3) as px:
         t0 = time.perf_counter()
-        link = Link.open(px.url)
-        loop = CompensatorLoop(link, timeout_s=0.3)
-        loop.engage(ZeroInjection(loop.info, loop.lookahead))
-        with pytest.raises(LinkFault):
-            loop.run(lambda k, p: False, seconds=5)
-        # severed 0.3 s after connecting; detected within the PES timeout (0.3 s) after that
-        assert 0.3 <= time.perf_counter() - t0 < 0.3 + 0.3 + 0.3 and px.severed == 1
-        link.close()
-        link = Link.open(px.url)  # a new connection is served
-        assert CompensatorLoop(link).info.preset == faults.PRESET
-        link.close()
+        with Link.open(px.url) as link:
+            loop = CompensatorLoop(link, timeout_s=0.3)
+            loop.engage(ZeroInjection(loop.info, loop.lookahead))
+            with pytest.raises(LinkFault):
+                loop.run(lambda k, p: False, seconds=5)
+            # severed 0.3 s after connecting; detected within the PES timeout (0.3 s) after that
+            assert 0.3 <= time.perf_counter() - t0 < 0.3 + 0.3 + 0.3 and px.severed == 1
+        with Link.open(px.url) as link:  # a new connection is served
+            assert CompensatorLoop(link).info.preset == faults.PRESET

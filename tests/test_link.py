@@ -25,11 +25,10 @@ def _run(loop, comp, samples):
 def test_lockstep_1000_revolutions_zero_lost_and_same_pes_as_in_process(graham):
     n = graham.sectors
     with drive_process("graham2006", seed=5) as (_, url):
-        link = Link.open(url)
-        loop = CompensatorLoop(link, lookahead=5 * n)
-        got = _run(loop, ZeroInjection(loop.info, loop.lookahead), 1000 * n)
-        status = dict(loop.counters.drive_status)
-        link.close()
+        with Link.open(url) as link:
+            loop = CompensatorLoop(link, lookahead=5 * n)
+            got = _run(loop, ZeroInjection(loop.info, loop.lookahead), 1000 * n)
+            status = dict(loop.counters.drive_status)
     first = got[0][0]
     pes = np.concatenate([p for _, p in got])[: 1000 * n]
     assert first == 0 and all(k2 == k1 + p.size for (k1, p), (k2, _) in zip(got, got[1:], strict=False))
@@ -55,10 +54,9 @@ class _Square(Compensator):
 
 def test_out_of_range_injection_never_reaches_the_drive_and_is_counted():
     with drive_process("graham2006", seed=1) as (_, url):
-        link = Link.open(url)
-        loop = CompensatorLoop(link, lookahead=120)
-        _run(loop, _Square(loop.info, loop.lookahead), 20 * 120)
-        link.close()
+        with Link.open(url) as link:
+            loop = CompensatorLoop(link, lookahead=120)
+            _run(loop, _Square(loop.info, loop.lookahead), 20 * 120)
     assert loop.counters.clamped > 0  # the compensator's safety limits cut it
     assert loop.counters.drive_status.get("drive_clamped", 0) == 0  # the drive never saw it
 
@@ -80,9 +78,8 @@ def test_malformed_frames_are_counted_and_rejected_by_the_drive():
             data += s.recv(4096)
         s.close()
         assert proc.poll() is None  # still serving
-        link = Link.open(url)
-        loop = CompensatorLoop(link, lookahead=120)
-        link.close()
+        with Link.open(url) as link:
+            loop = CompensatorLoop(link, lookahead=120)
     assert loop.info.preset == "graham2006"
 
 
@@ -118,10 +115,9 @@ def test_lockstep_over_vcan(graham):
                              "--link", "socketcan://vcan0", "--seconds", "60"], stdout=subprocess.PIPE, text=True)
     try:
         proc.stdout.readline()
-        link = Link.open("socketcan://vcan0")
-        loop = CompensatorLoop(link, lookahead=120)
-        got = _run(loop, ZeroInjection(loop.info, loop.lookahead), 100 * 120)
-        link.close()
+        with Link.open("socketcan://vcan0") as link:
+            loop = CompensatorLoop(link, lookahead=120)
+            got = _run(loop, ZeroInjection(loop.info, loop.lookahead), 100 * 120)
         assert loop.counters.pes_lost == 0 and len(got) > 0
     finally:
         proc.terminate()

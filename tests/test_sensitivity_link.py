@@ -33,15 +33,14 @@ def test_multisine_through_the_link_matches_exact_s(tmp_path):
     # as 1 / sqrt(128) (per estimate 4-5 % at harmonics 1-5, 0.25 % above harmonic 20).
     path = _quiet_preset(tmp_path)
     with drive_process(str(path), seed=1) as (_, url):
-        link = Link.open(url)
-        loop = CompensatorLoop(link, lookahead=120)
-        full = loop.info.full_scale(Channel.REF)
-        meas = ShapedMeasurement(loop.info, loop.lookahead, Channel.REF, amplitude=full, first_revolutions=1,
-                                 first_excitations=4, revolutions=1, excitations=128, settle=1)
-        loop.engage(meas, ramp_in=False)
-        loop.run(lambda k, p: meas.done, seconds=120)
-        loop.disengage()
-        link.close()
+        with Link.open(url) as link:
+            loop = CompensatorLoop(link, lookahead=120)
+            full = loop.info.full_scale(Channel.REF)
+            meas = ShapedMeasurement(loop.info, loop.lookahead, Channel.REF, amplitude=full, first_revolutions=1,
+                                     first_excitations=4, revolutions=1, excitations=128, settle=1)
+            loop.engage(meas, ramp_in=False)
+            loop.run(lambda k, p: meas.done, seconds=120)
+            loop.disengage()
     fr = meas.result()
     exact = DriveModel.from_preset(load_preset(path)).sensitivity(fr.freq_hz)
     ratio = fr.values / exact

@@ -40,7 +40,7 @@ from hil.algorithms.repetitive import loop_margins, margin_grid, minimum_varianc
 from hil.algorithms.stats import pes_stats
 from hil.runtime.loop import LinkFault
 
-from .harness import drive_process, lockstep_run
+from .harness import drive_process, lockstep_run, serve_tail
 
 PERIODS = {"one_period": (78,), "two_period": (78, 134), "three_period": (78, 134, 23)}
 PAPER = {"margin_weight": 0.0}  # eq. (28) alone
@@ -136,8 +136,7 @@ def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_p
 
             comp.process = timed
             loop.run(on_pes, seconds=seconds + 5)
-            time.sleep(3 * loop.info.sectors / loop.info.fs_hz)  # let the last DRIVE_STATUS arrive
-            loop.run(lambda k, p: True, seconds=1.0)
+            serve_tail(loop)
             loop.disengage()
             counters = loop.counters.to_dict()
         finally:

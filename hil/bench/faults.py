@@ -201,8 +201,7 @@ def link_row(url: str, kind: str, rate: float = 0.02, revolutions: int = 300, se
     """
     reference = reference or Reference()
     with FaultProxy(_address(url), seed=seed) as px:
-        link = Link.open(px.url)
-        try:
+        with Link.open(px.url) as link:
             loop = CompensatorLoop(link, lookahead=5 * load_preset(PRESET).sectors, timeout_s=POLICY.timeout_s)
             n = loop.info.sectors
             px.set_faults(down=LinkFaults(**{kind: rate}, ids={PES_ID}))
@@ -220,8 +219,6 @@ def link_row(url: str, kind: str, rate: float = 0.02, revolutions: int = 300, se
             loop.run(on_pes, seconds=60)
             wall = time.perf_counter() - t0
             loop.disengage()
-        finally:
-            link.close()
     b, lsb = loop.batch, loop.info.pes_lsb_track
     misplaced = sum(int(not np.allclose(p[j:j + b], reference(k + j, b), atol=0.5 * lsb))
                     for k, p in got for j in range(0, p.size, b))

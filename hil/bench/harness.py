@@ -36,6 +36,19 @@ def drive_process(preset: str = "graham2006", mode: str = "lockstep", seed: int 
                 proc.wait()
 
 
+def serve_tail(loop, revolutions: int = 3) -> None:
+    """Keep an engaged ``loop`` serving ``revolutions`` more, so that the drive's last DRIVE_STATUS (one a
+    revolution) counts every sample served before. Pausing instead leaves the drive without injections,
+    which a real-time drive rightly counts as late (~200 samples at the end of every run)."""
+    samples = [0]
+
+    def on_pes(k, pes) -> bool:
+        samples[0] += pes.size
+        return samples[0] >= revolutions * loop.info.sectors
+
+    loop.run(on_pes, seconds=1.0 + revolutions * loop.info.sectors / loop.info.fs_hz)
+
+
 def lockstep_run(preset: str, make_compensator, revolutions: int, lookahead: int, seed: int = 0,
                  plant_index: int = 0, on_revolution=None, timeout_s: float = 1800.0,
                  extra: tuple[str, ...] = ()):
@@ -53,8 +66,7 @@ def lockstep_run(preset: str, make_compensator, revolutions: int, lookahead: int
     extra = (*extra, "--plant-index", str(plant_index)) if plant_index else extra
     rows = []
     with drive_process(preset, "lockstep", seed=seed, extra=extra) as (_, url):
-        link = Link.open(url)
-        try:
+        with Link.open(url) as link:
             loop = CompensatorLoop(link, lookahead=lookahead)
             comp = make_compensator(loop.info, loop.lookahead)
             acc = RevolutionAccumulator(loop.info.sectors, window=1)
@@ -69,6 +81,4 @@ def lockstep_run(preset: str, make_compensator, revolutions: int, lookahead: int
 
             loop.run(on_pes, seconds=timeout_s)
             loop.disengage()
-        finally:
-            link.close()
     return np.array(rows)

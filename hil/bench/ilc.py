@@ -90,43 +90,42 @@ def bench_ilc(preset: str = "graham2006", iterations: int = 6, seed: int = 1, pl
     tables: dict[int, np.ndarray] = {0: np.zeros(n)}
     gammas: dict[int, float] = {0: 0.0}
     with drive_process(preset, "lockstep", seed=seed, extra=extra) as (_, url):
-        link = Link.open(url)
-        loop = CompensatorLoop(link, lookahead=n)
-        acc = RevolutionAccumulator(n, window=1)
-        info = loop.info
-        loop.engage(ZeroInjection(info, loop.lookahead, Channel.REF), ramp_in=False)
-        ilc = IlcCompensator(info, loop.lookahead, step_size=gamma, revolutions=revolutions, averaging=averaging)
-        switches: list[tuple[int, int]] = [(0, 0)]  # (first sample of a table, its iteration)
-        state = {"engaged_ilc": False}
+        with Link.open(url) as link:
+            loop = CompensatorLoop(link, lookahead=n)
+            acc = RevolutionAccumulator(n, window=1)
+            info = loop.info
+            loop.engage(ZeroInjection(info, loop.lookahead, Channel.REF), ramp_in=False)
+            ilc = IlcCompensator(info, loop.lookahead, step_size=gamma, revolutions=revolutions, averaging=averaging)
+            switches: list[tuple[int, int]] = [(0, 0)]  # (first sample of a table, its iteration)
+            state = {"engaged_ilc": False}
 
-        def on_pes(k: int, pes: np.ndarray) -> bool:
-            for r, row in acc.feed(k, pes):
-                if r < SETTLE_REVOLUTIONS:
-                    continue
-                if not state["engaged_ilc"]:
-                    labelled.setdefault(0, []).append(row)
-                    index.setdefault(0, []).append(r)
-                    if len(labelled[0]) == baseline_revolutions:
-                        loop.switch(ilc)
-                        state["engaged_ilc"] = True
-                        _progress(f"baseline done at revolution {r}; measuring S and learning")
-                    continue
-                start, it = switches[-1]
-                if it and r * n >= start + ilc.settle * n:
-                    labelled.setdefault(it, []).append(row)
-                    index.setdefault(it, []).append(r)
-            if state["engaged_ilc"] and ilc.iteration != switches[-1][1]:
-                switches.append((ilc.table_start, ilc.iteration))
-                tables[ilc.iteration] = quantise(ilc.z, info.ref_lsb_track)[0] * info.ref_lsb_track
-                gammas[ilc.iteration] = ilc.gamma
-                _progress(f"iteration {ilc.iteration} (gamma {ilc.gamma:.3f}, table from sample {ilc.table_start})")
-                if ilc.iteration == iterations:
-                    ilc.freeze()  # the last table stays: measure it over verify_revolutions
-            return len(labelled.get(iterations, [])) >= verify_revolutions
+            def on_pes(k: int, pes: np.ndarray) -> bool:
+                for r, row in acc.feed(k, pes):
+                    if r < SETTLE_REVOLUTIONS:
+                        continue
+                    if not state["engaged_ilc"]:
+                        labelled.setdefault(0, []).append(row)
+                        index.setdefault(0, []).append(r)
+                        if len(labelled[0]) == baseline_revolutions:
+                            loop.switch(ilc)
+                            state["engaged_ilc"] = True
+                            _progress(f"baseline done at revolution {r}; measuring S and learning")
+                        continue
+                    start, it = switches[-1]
+                    if it and r * n >= start + ilc.settle * n:
+                        labelled.setdefault(it, []).append(row)
+                        index.setdefault(it, []).append(r)
+                if state["engaged_ilc"] and ilc.iteration != switches[-1][1]:
+                    switches.append((ilc.table_start, ilc.iteration))
+                    tables[ilc.iteration] = quantise(ilc.z, info.ref_lsb_track)[0] * info.ref_lsb_track
+                    gammas[ilc.iteration] = ilc.gamma
+                    _progress(f"iteration {ilc.iteration} (gamma {ilc.gamma:.3f}, table from sample {ilc.table_start})")
+                    if ilc.iteration == iterations:
+                        ilc.freeze()  # the last table stays: measure it over verify_revolutions
+                return len(labelled.get(iterations, [])) >= verify_revolutions
 
-        loop.run(on_pes, seconds=600)
-        loop.disengage()
-        link.close()
+            loop.run(on_pes, seconds=600)
+            loop.disengage()
     # the floor over the same revolutions, and the drive's truth
     end_rev = max(index[iterations]) + 1
     floor = EmulatedDrive(p, seed=seed, plant_index=plant_index, repeatable=False).run(end_rev * n).reshape(-1, n)

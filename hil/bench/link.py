@@ -18,7 +18,7 @@ from hil.protocol.link import Link
 from hil.runtime.loop import CompensatorLoop, LinkFault
 from hil.runtime.priority import raise_priority, restore_priority
 
-from .harness import drive_process
+from .harness import drive_process, serve_tail
 
 #: look-ahead of the lockstep run: deeper pipelining between the two processes, same numbers
 LOCKSTEP_REVOLUTIONS = 5
@@ -29,8 +29,7 @@ def _progress(msg: str) -> None:
 
 
 def _engaged_run(url: str, lookahead: int, revolutions: int | None, seconds: float | None) -> dict:
-    link = Link.open(url)
-    try:
+    with Link.open(url) as link:
         loop = CompensatorLoop(link, lookahead=lookahead)
         n = loop.info.sectors
         loop.engage(ZeroInjection(loop.info, loop.lookahead, Channel.DAC), ramp_in=False)
@@ -53,30 +52,29 @@ def _engaged_run(url: str, lookahead: int, revolutions: int | None, seconds: flo
             _progress(f"link fault after {done[0] // n} revolutions: {fault}")
         wall = time.perf_counter() - t0
         if fault is None:
-            time.sleep(3 * n / loop.info.fs_hz)  # let the last DRIVE_STATUS arrive
-            loop.run(lambda k, p: True, seconds=1.0)
+            serve_tail(loop)
             loop.disengage()
         return {"samples": done[0], "wall_s": wall, "fs_hz": loop.info.fs_hz, "sectors": n,
                 "lookahead": loop.lookahead, "fault": fault, **loop.counters.to_dict()}
-    finally:
-        link.close()
 
 
 def bench_link(preset: str = "graham2006", seconds: float = 60.0, revolutions: int = 2000,
-               rt_priority: int = 0) -> dict:
+               rt_priority: int = 0, realtime_lookahead: int | None = None) -> dict:
     """Lockstep speed and real-time on-time fraction for ``preset`` (see module doc).
 
-    ``rt_priority`` > 0 runs both real-time processes under SCHED_FIFO at that priority.
+    ``rt_priority`` > 0 runs both real-time processes under SCHED_FIFO at that priority;
+    ``realtime_lookahead`` is the real-time run's look-ahead in samples (default one revolution).
     """
     n = load_preset(preset).sectors
+    realtime_lookahead = realtime_lookahead or n
     _progress(f"lockstep: {revolutions} revolutions of {preset}, look-ahead {LOCKSTEP_REVOLUTIONS} revolutions")
     with drive_process(preset, "lockstep", seconds=seconds + 600) as (_, url):
         lock = _engaged_run(url, LOCKSTEP_REVOLUTIONS * n, revolutions, None)
-    _progress(f"real time: {seconds:.0f} s with a look-ahead of one revolution")
+    _progress(f"real time: {seconds:.0f} s with a look-ahead of {realtime_lookahead} samples")
     extra = ("--rt-priority", str(rt_priority)) if rt_priority else ()
     with drive_process(preset, "realtime", seconds=seconds + 60, extra=extra) as (_, url):
         sched = raise_priority(rt_priority)
-        rt = _engaged_run(url, n, None, seconds)
+        rt = _engaged_run(url, realtime_lookahead, None, seconds)
         restore_priority()
     late = rt.get("drive_late", 0)
     fs = lock["fs_hz"]
