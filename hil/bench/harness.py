@@ -8,6 +8,12 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from hil.runtime.loop import CompensatorLoop
 
 
 @contextmanager
@@ -36,13 +42,13 @@ def drive_process(preset: str = "graham2006", mode: str = "lockstep", seed: int 
                 proc.wait()
 
 
-def serve_tail(loop, revolutions: int = 3) -> None:
+def serve_tail(loop: CompensatorLoop, revolutions: int = 3) -> None:
     """Keep an engaged ``loop`` serving ``revolutions`` more, so that the drive's last DRIVE_STATUS (one a
     revolution) counts every sample served before. Pausing instead leaves the drive without injections,
     which a real-time drive rightly counts as late (~200 samples at the end of every run)."""
     samples = [0]
 
-    def on_pes(k, pes) -> bool:
+    def on_pes(k: int, pes: np.ndarray) -> bool:
         samples[0] += pes.size
         return samples[0] >= revolutions * loop.info.sectors
 
@@ -57,8 +63,6 @@ def lockstep_run(preset: str, make_compensator, revolutions: int, lookahead: int
     ``make_compensator(info, lookahead)`` builds it once the drive's info is read;
     ``on_revolution(rev, pes, compensator)`` sees every completed revolution.
     """
-    import numpy as np
-
     from hil.algorithms.stats import RevolutionAccumulator
     from hil.protocol.link import Link
     from hil.runtime.loop import CompensatorLoop
