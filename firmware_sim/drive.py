@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hil.algorithms.base import Channel, DriveInfo
+from hil.core import Channel, DriveInfo
 
 from .disturbances import Disturbances
 from .model import DriveModel

@@ -40,7 +40,7 @@ from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 
-from hil.algorithms.base import ParameterError
+from hil.core import ParameterError
 from hil.protocol import codec
 
 from .ports import read_chunk, split_messages

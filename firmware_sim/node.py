@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.algorithms.base import Channel
+from hil.core import Channel
 from hil.protocol import codec, reassembly
 from hil.protocol.busload import choose_layout
 

@@ -76,18 +76,9 @@ def _bench_faults(args: argparse.Namespace) -> int:
 
 
 def _busload(args: argparse.Namespace) -> int:
-    from firmware_sim.preset import known_presets, load_preset
-    from hil.protocol.busload import busload, choose_layout
+    from hil.bench.link import busload_table
 
-    rows = []
-    for name in known_presets():
-        p = load_preset(name)
-        fd = choose_layout(p.fs_hz, p.sectors)
-        b = busload(p.fs_hz, p.sectors, fd=fd)
-        rows.append({"preset": name, "fs_hz": p.fs_hz, "layout": "fd" if fd else "classic", "batch": b["batch"],
-                     "busload_pct": round(b["busload_pct"], 2),
-                     "classic_busload_pct": round(busload(p.fs_hz, p.sectors, fd=False)["busload_pct"], 2)})
-    return _print({"limit_pct": 60.0, "presets": rows}, args.json)
+    return _print(busload_table(), args.json)
 
 
 def _report(args: argparse.Namespace) -> int:
@@ -99,8 +90,9 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from hil.bench.demo import add_demo_args, demo_main
     from hil.commands.client import add_ctl_args, ctl_main
-    from hil.runtime.app import add_demo_args, add_run_args, demo_main, run_main
+    from hil.runtime.app import add_run_args, run_main
     from hil.telemetry.monitor import add_monitor_args, monitor_main
     from hil.telemetry.router import add_router_args, router_main
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from hil.algorithms.adaptive_filters import InverseQrRls, Lms, Nlms, Rls
-from hil.algorithms.base import ParameterError
+from hil.core import ParameterError
 
 
 def _problem(n=12, samples=600, noise=0.1, seed=0):

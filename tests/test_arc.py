@@ -13,9 +13,9 @@ from firmware_sim.drive import drive_info
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
 from hil.algorithms.arc import ArcCompensator, ShapedQuantiser, noise_shaping_filter, wiener_q
-from hil.algorithms.base import Channel, ParameterError
-from hil.algorithms.identification import FrequencyResponse
 from hil.algorithms.repetitive import Plant, loop_margins, margin_grid, output_sensitivity, plant_from_model
+from hil.core import Channel, ParameterError
+from hil.model.response import FrequencyResponse
 from tests.test_repetitive import expanded_k_o
 
 FS = 9360.0

@@ -2,7 +2,7 @@
 
 import pytest
 
-from hil.algorithms.base import ParameterError
+from hil.core import ParameterError
 from hil.protocol.busload import busload, choose_layout, frame_bits, frame_time
 
 # Hand computation (independent of the code):

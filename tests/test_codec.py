@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.algorithms.base import Channel, DriveInfo, ParameterError
+from hil.core import Channel, DriveInfo, ParameterError
 from hil.protocol import codec
 from hil.protocol.codec import (
     Command,

@@ -13,10 +13,10 @@ import time
 import pytest
 import zenoh
 
-from hil.algorithms.base import ParameterError
 from hil.commands.client import ctl_main, parse_assignments, send_command
 from hil.commands.protocol import Command, CommandError, make_reply, parse_command
 from hil.commands.server import CommandServer
+from hil.core import ParameterError
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.router import secure_router
 

@@ -5,7 +5,7 @@ import pytest
 
 from firmware_sim.drive import EmulatedDrive
 from firmware_sim.model import DriveModel
-from hil.algorithms.base import Channel
+from hil.core import Channel
 
 
 def test_same_seed_bit_identical_whatever_the_block_size(graham):

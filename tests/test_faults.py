@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from firmware_sim.fault_proxy import DOWN, UP, FaultProxy, LinkFaults
-from hil.algorithms.base import ParameterError, ZeroInjection
+from hil.algorithms.base import ZeroInjection
 from hil.bench import faults
 from hil.bench.harness import drive_process
+from hil.core import ParameterError
 
 N = 120  # graham2006 sectors
 LOOKAHEAD_BATCHES = 5 * N // 5  # the link rows' look-ahead: 5 revolutions of 5-sample batches

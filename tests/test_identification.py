@@ -17,16 +17,15 @@ import pytest
 from firmware_sim.drive import drive_info as firmware_drive_info
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
-from hil.algorithms.base import Channel, DriveInfo, ParameterError
 from hil.algorithms.identification import (
-    FrequencyResponse,
     IdentificationError,
     SensitivityMeasurement,
     ShapedMeasurement,
-    all_harmonics,
     multisine,
     shaped_lines,
 )
+from hil.core import Channel, DriveInfo, ParameterError
+from hil.model.response import FrequencyResponse, all_harmonics
 
 PRESET = load_preset("graham2006")
 MODEL = DriveModel.from_preset(PRESET)

@@ -13,8 +13,6 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from hil.algorithms.base import Channel, ParameterError
-from hil.algorithms.identification import FrequencyResponse
 from hil.algorithms.ilc import (
     IlcCompensator,
     averaged_step_size,
@@ -28,6 +26,8 @@ from hil.algorithms.ilc import (
     step_size_schedule,
     worst_case_contraction,
 )
+from hil.core import Channel, ParameterError
+from hil.model.response import FrequencyResponse
 from tests.test_identification import (
     FS,
     HARMONICS,

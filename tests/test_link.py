@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from firmware_sim.drive import EmulatedDrive
-from hil.algorithms.base import Channel, Compensator, Injection, ZeroInjection
+from hil.algorithms.base import Compensator, Injection, ZeroInjection
 from hil.bench.harness import drive_process
+from hil.core import Channel
 from hil.protocol import codec
 from hil.protocol.link import Link, bus_config
 from hil.runtime.loop import CompensatorLoop

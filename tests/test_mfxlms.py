@@ -11,8 +11,6 @@ from firmware_sim.disturbances import rro_profile
 from firmware_sim.drive import drive_info
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
-from hil.algorithms.base import Channel, ParameterError
-from hil.algorithms.identification import FrequencyResponse
 from hil.algorithms.mfxlms import (
     SHAPING_START,
     MfxLmsCompensator,
@@ -27,6 +25,8 @@ from hil.algorithms.mfxlms import (
     variable_step_size,
 )
 from hil.bench.mfxlms_plots import plot_figures
+from hil.core import Channel, ParameterError
+from hil.model.response import FrequencyResponse
 
 PRESET = load_preset("graham2006")
 MODEL = DriveModel.from_preset(PRESET)

@@ -7,7 +7,7 @@ import logging
 import numpy as np
 import pytest
 
-from hil.algorithms.base import DriveInfo, ParameterError
+from hil.core import DriveInfo, ParameterError
 from hil.runtime import persistence
 from hil.runtime.persistence import (
     CorruptStateError,

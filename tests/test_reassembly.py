@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from hil.algorithms.base import ParameterError
+from hil.core import ParameterError
 from hil.protocol.reassembly import Reassembler
 
 PER_ANCHOR = 24  # batches per revolution in graham2006 (120 sectors / 5): one anchor (DRIVE_SYNC) each

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.algorithms.base import Channel, DriveInfo
 from hil.bench.report import report_main
+from hil.core import Channel, DriveInfo
 from hil.runtime import recording
 from hil.runtime.recording import Recorder, load_run
 
@@ -88,7 +88,7 @@ def test_run_reads_back_with_numpy_and_json_only(tmp_path):
 
 _CRASH = """
 import sys, time, numpy as np
-from hil.algorithms.base import DriveInfo
+from hil.core import DriveInfo
 from hil.runtime.recording import Recorder
 info = DriveInfo(**{info!r})
 rec = Recorder(sys.argv[1], {{}}, info, flush_interval_s=0.1)

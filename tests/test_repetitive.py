@@ -10,7 +10,6 @@ import scipy.signal
 
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
-from hil.algorithms.base import ParameterError
 from hil.algorithms.repetitive import (
     Plant,
     RepetitiveFilter,
@@ -27,6 +26,7 @@ from hil.algorithms.repetitive import (
     q_filter,
     residual_attenuation,
 )
+from hil.core import ParameterError
 
 FS = 9360.0
 PERIODS = {1: (78,), 2: (78, 134), 3: (78, 134, 23)}

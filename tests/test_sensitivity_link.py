@@ -6,9 +6,9 @@ import numpy as np
 
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import PRESET_DIR, load_preset
-from hil.algorithms.base import Channel
 from hil.algorithms.identification import ShapedMeasurement
 from hil.bench.harness import drive_process
+from hil.core import Channel
 from hil.protocol.link import Link
 from hil.runtime.loop import CompensatorLoop
 

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from hil.algorithms.base import Channel
 from hil.bench.harness import drive_process
 from hil.commands.client import send_command
 from hil.commands.server import CommandServer
+from hil.core import Channel
 from hil.protocol.link import Link
 from hil.runtime.loop import request_info
 from hil.runtime.persistence import StateStore

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from hil.algorithms.base import ParameterError
 from hil.algorithms.stats import (
     RevolutionAccumulator,
     harmonic_amplitudes,
@@ -12,6 +11,7 @@ from hil.algorithms.stats import (
     repeatable,
     three_sigma_pct,
 )
+from hil.core import ParameterError
 
 N = 120
 SECTOR = np.arange(N)

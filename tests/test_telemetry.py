@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from hil.algorithms.base import ParameterError
+from hil.core import ParameterError
 from hil.telemetry import keys
 from hil.telemetry.publisher import TelemetryPublisher, to_json
 from hil.telemetry.zenoh_config import (

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from .base import ParameterError
+from hil.core import ParameterError
 
 
 def _positive(field: str, value: float) -> float:

@@ -59,9 +59,11 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
+from hil.core import Channel, DriveInfo, ParameterError
+from hil.model.response import FrequencyResponse
+
 from .adaptive_filters import InverseQrRls, Nlms
-from .base import Channel, Compensator, DriveInfo, Injection, ParameterError
-from .identification import FrequencyResponse
+from .base import Compensator, Injection
 from .repetitive import (
     InternalModel,
     Plant,

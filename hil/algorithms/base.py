@@ -8,7 +8,7 @@ so a feedback method sees PES up to ``j - L`` when it computes sample ``j``,
 and a feedforward method (ILC table, MFX-LMS regressor) is simply evaluated
 ``L`` samples ahead.
 
-Sign convention of the drive (see ``firmware_sim.model``)::
+Sign convention of the drive (``docs/conventions.md``)::
 
     pes = S (rro + nrro - ref_offset) - R (dac_offset + force)
 
@@ -17,48 +17,13 @@ with ``S = 1/(1 + G C)`` and ``R = G/(1 + G C)``.
 
 from __future__ import annotations
 
-import enum
 from abc import ABC, abstractmethod
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-
-class Channel(enum.IntEnum):
-    """Injection point on the drive."""
-
-    DAC = 0  #: offset added to the controller output at the plant input
-    REF = 1  #: offset subtracted from the track reference
-
-
-@dataclass(frozen=True)
-class DriveInfo:
-    """What a drive states about itself when asked (the DRIVE_INFO pages)."""
-
-    preset: str
-    fs_hz: float
-    sectors: int
-    rpm: float
-    track_pitch_m: float
-    pes_lsb_track: float
-    dac_lsb: float
-    dac_full_scale: float
-    ref_lsb_track: float
-    ref_full_scale_track: float
-    version: int = 1
-
-    @property
-    def spin_hz(self) -> float:
-        """Rotation frequency (fs / sectors)."""
-        return self.fs_hz / self.sectors
-
-    def full_scale(self, channel: Channel) -> float:
-        """Largest injection magnitude the drive accepts on ``channel``."""
-        return self.dac_full_scale if channel is Channel.DAC else self.ref_full_scale_track
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+from hil.core import Channel, DriveInfo, ParameterError
 
 
 @dataclass(frozen=True)
@@ -68,14 +33,6 @@ class Injection:
     channel: Channel
     first_sample: int
     values: np.ndarray
-
-
-class ParameterError(ValueError):
-    """A parameter outside its allowed range; names the field and the range."""
-
-    def __init__(self, field: str, value: Any, allowed: str):
-        self.field, self.value, self.allowed = field, value, allowed
-        super().__init__(f"{field}={value!r} is invalid: allowed {allowed}")
 
 
 class Compensator(ABC):

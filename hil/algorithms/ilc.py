@@ -18,14 +18,11 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from .base import Channel, Compensator, DriveInfo, Injection, ParameterError
-from .identification import (
-    FrequencyResponse,
-    ShapedMeasurement,
-    all_harmonics,
-    check_harmonics,
-    next_boundary,
-)
+from hil.core import Channel, DriveInfo, ParameterError
+from hil.model.response import FrequencyResponse, all_harmonics, check_harmonics
+
+from .base import Compensator, Injection
+from .identification import ShapedMeasurement, next_boundary
 
 PHASES = ("identifying", "learning", "converged")
 HISTORY_LIMIT = 10000  #: per-iteration records kept (the oldest are dropped)

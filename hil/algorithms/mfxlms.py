@@ -116,8 +116,10 @@ import control
 import numpy as np
 import scipy.linalg
 
+from hil.core import Channel, DriveInfo, ParameterError
+
 from .adaptive_filters import AdaptiveFilter, Lms, Nlms, Rls
-from .base import Channel, Compensator, DriveInfo, Injection, ParameterError
+from .base import Compensator, Injection
 
 if TYPE_CHECKING:
     from firmware_sim.model import DriveModel

@@ -6,7 +6,9 @@ import importlib
 import inspect
 from typing import Any
 
-from .base import Compensator, DriveInfo, ParameterError
+from hil.core import DriveInfo, ParameterError
+
+from .base import Compensator
 
 #: method name -> (module, class); imported when first used
 CLASSES = {"ilc": ("hil.algorithms.ilc", "IlcCompensator"), "mfxlms": ("hil.algorithms.mfxlms", "MfxLmsCompensator"),

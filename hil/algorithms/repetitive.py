@@ -52,7 +52,7 @@ import numpy as np
 import scipy.linalg
 import scipy.signal
 
-from .base import ParameterError
+from hil.core import ParameterError
 
 #: default zero-phase low-pass q0 of eq. (33)
 Q0_TAPS = (0.2, 0.6, 0.2)

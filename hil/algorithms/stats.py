@@ -25,7 +25,7 @@ from collections import deque
 
 import numpy as np
 
-from hil.algorithms.base import ParameterError
+from hil.core import ParameterError
 
 
 def _revolutions(pes_revs: np.ndarray) -> np.ndarray:

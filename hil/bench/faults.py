@@ -44,9 +44,10 @@ from firmware_sim.node import DriveNode
 from firmware_sim.ports import Port
 from firmware_sim.preset import load_preset
 from hil.algorithms import registry
-from hil.algorithms.base import Channel, Compensator, Injection, ZeroInjection
-from hil.algorithms.identification import FrequencyResponse, all_harmonics
+from hil.algorithms.base import Compensator, Injection, ZeroInjection
 from hil.algorithms.ilc import IlcCompensator
+from hil.core import Channel
+from hil.model.response import FrequencyResponse, all_harmonics
 from hil.protocol import codec
 from hil.protocol.link import Link
 from hil.runtime import service

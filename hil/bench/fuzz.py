@@ -22,8 +22,8 @@ from hypothesis import strategies as st
 
 from firmware_sim.drive import drive_info
 from firmware_sim.preset import PRESET_DIR, Preset, PresetError, load_preset, parse_preset
-from hil.algorithms.base import Channel
 from hil.commands.protocol import VERBS, Command, CommandError, parse_command
+from hil.core import Channel
 from hil.protocol import codec
 
 # ---- frames -----------------------------------------------------------------------------------------

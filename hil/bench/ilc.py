@@ -24,10 +24,11 @@ import numpy as np
 from firmware_sim.drive import EmulatedDrive
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
-from hil.algorithms.base import Channel, ParameterError, ZeroInjection
-from hil.algorithms.identification import all_harmonics
+from hil.algorithms.base import ZeroInjection
 from hil.algorithms.ilc import IlcCompensator
 from hil.algorithms.stats import RevolutionAccumulator, pes_stats, three_sigma_pct
+from hil.core import Channel, ParameterError
+from hil.model.response import all_harmonics
 from hil.protocol.codec import quantise
 from hil.protocol.link import Link
 from hil.runtime.loop import CompensatorLoop

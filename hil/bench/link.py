@@ -12,7 +12,8 @@ import sys
 import time
 
 from firmware_sim.preset import load_preset
-from hil.algorithms.base import Channel, ZeroInjection
+from hil.algorithms.base import ZeroInjection
+from hil.core import Channel
 from hil.protocol.busload import busload, choose_layout
 from hil.protocol.link import Link
 from hil.runtime.loop import CompensatorLoop, LinkFault
@@ -95,3 +96,18 @@ def bench_link(preset: str = "graham2006", seconds: float = 60.0, revolutions: i
         "busload_pct": round(busload(fs, n, fd=fd)["busload_pct"], 2),
         "can_fd": fd,
     }
+
+
+def busload_table() -> dict:
+    """Bus load of every shipped preset in the layout it uses, and in the classic layout."""
+    from firmware_sim.preset import known_presets, load_preset
+
+    rows = []
+    for name in known_presets():
+        p = load_preset(name)
+        fd = choose_layout(p.fs_hz, p.sectors)
+        b = busload(p.fs_hz, p.sectors, fd=fd)
+        rows.append({"preset": name, "fs_hz": p.fs_hz, "layout": "fd" if fd else "classic", "batch": b["batch"],
+                     "busload_pct": round(b["busload_pct"], 2),
+                     "classic_busload_pct": round(busload(p.fs_hz, p.sectors, fd=False)["busload_pct"], 2)})
+    return {"limit_pct": 60.0, "presets": rows}

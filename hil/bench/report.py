@@ -22,8 +22,8 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure  # no pyplot: no global backend, no screen
 
-from hil.algorithms.base import ParameterError
 from hil.algorithms.stats import RevolutionAccumulator, harmonic_amplitudes, pes_stats, three_sigma_pct
+from hil.core import ParameterError
 from hil.runtime.recording import load_run
 
 #: most points drawn per curve of three_sigma.png (revolutions are subsampled beyond it)

@@ -23,8 +23,8 @@ from typing import Any
 
 import zenoh
 
-from hil.algorithms.base import ParameterError
 from hil.commands.protocol import VERBS, CommandError, parse_command
+from hil.core import ParameterError
 from hil.telemetry.keys import command_selector
 from hil.telemetry.zenoh_config import add_zenoh_args, cli_args, config_from_args
 

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from hil.algorithms.base import ParameterError
+from hil.core import ParameterError
 
 VERBS = ("start", "stop", "hold", "resume", "reset", "status", "save", "load")
 DEFAULT_METHODS = ("ilc", "mfxlms", "arc")

@@ -22,8 +22,8 @@ from typing import Any
 
 import zenoh
 
-from hil.algorithms.base import ParameterError
 from hil.commands.protocol import VERBS, Command, CommandError, make_reply, parse_command
+from hil.core import ParameterError
 from hil.telemetry.keys import CMD, ROOT, command_key
 from hil.telemetry.publisher import to_json
 

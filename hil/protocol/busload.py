@@ -10,7 +10,7 @@ are classic 8-byte frames in both layouts (the DBC declares them StandardCAN).
 
 from __future__ import annotations
 
-from hil.algorithms.base import ParameterError
+from hil.core import ParameterError
 
 from .codec import database, layout
 

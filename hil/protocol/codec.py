@@ -48,7 +48,7 @@ from typing import Any, ClassVar
 import cantools
 import numpy as np
 
-from hil.algorithms.base import Channel, DriveInfo, ParameterError
+from hil.core import Channel, DriveInfo, ParameterError
 
 DBC_PATH = Path(__file__).with_name("drive.dbc")
 PROTOCOL_VERSION = 1

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from typing import Generic, TypeVar
 
-from hil.algorithms.base import ParameterError
+from hil.core import ParameterError
 from hil.protocol.codec import SEQ_MODULO
 
 MAX_GAP = 8  #: a counter up to this many batches ahead is a gap; further is behind (stale)

@@ -28,7 +28,8 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from hil.algorithms.base import Channel, Compensator, DriveInfo
+from hil.algorithms.base import Compensator
+from hil.core import Channel, DriveInfo
 from hil.protocol import codec
 from hil.protocol.busload import choose_layout
 from hil.protocol.link import Link

@@ -32,10 +32,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from hil.algorithms.base import DriveInfo, ParameterError
+from hil.core import SCHEMA_VERSION, DriveInfo, ParameterError
 
 SCHEMA = "hil-state"
-SCHEMA_VERSION = 1
 #: DriveInfo fields that must match for learned state to apply (``version`` is the page layout)
 DRIVE_FIELDS = ("preset", "fs_hz", "sectors", "rpm", "track_pitch_m", "pes_lsb_track", "dac_lsb",
                 "dac_full_scale", "ref_lsb_track", "ref_full_scale_track")

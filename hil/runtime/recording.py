@@ -64,10 +64,9 @@ from typing import Any
 
 import numpy as np
 
-from hil.algorithms.base import Channel, DriveInfo, ParameterError
+from hil.core import SCHEMA_VERSION, Channel, DriveInfo, ParameterError
 
 SCHEMA = "hil-run"
-SCHEMA_VERSION = 1
 _log = logging.getLogger(__name__)
 
 #: write order at every flush: data before the index and segments that refer to it

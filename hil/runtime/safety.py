@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.algorithms.base import ParameterError
+from hil.core import ParameterError
 
 
 @dataclass

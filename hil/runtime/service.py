@@ -40,16 +40,16 @@ import can
 import numpy as np
 
 from hil.algorithms import registry
-from hil.algorithms.base import Channel, Compensator, ParameterError, ZeroInjection
+from hil.algorithms.base import Compensator, ZeroInjection
 from hil.algorithms.stats import RevolutionAccumulator, harmonic_amplitudes, three_sigma_pct
 from hil.commands.protocol import VERBS, CommandError, make_reply
+from hil.core import SCHEMA_VERSION, Channel, ParameterError
 from hil.protocol.link import Link
 
 from .loop import CompensatorLoop, LinkFault
 from .persistence import StateError, StateStore
 from .safety import SafetyLimits
 
-SCHEMA_VERSION = 1
 RUNNING = ("identifying", "learning", "adapting")
 HISTORY_LIMIT = 4096  #: revolutions of per-revolution stats kept in :attr:`Service.history` (~1 KB each)
 

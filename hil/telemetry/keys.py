@@ -16,9 +16,8 @@ from __future__ import annotations
 import re
 from typing import NamedTuple
 
-from hil.algorithms.base import ParameterError
+from hil.core import ParameterError
 
-SCHEMA_VERSION = 1
 ROOT = "hil"
 TOPICS = ("state", "stats", "pes", "link", "alarm")
 ALIVE = "alive"

@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from hil.algorithms.base import ParameterError
+from hil.core import ParameterError
 from hil.telemetry.keys import SCHEMA_VERSION, alive_key, drive_prefix, topic_key
 
 PES_DTYPE = "<f4"

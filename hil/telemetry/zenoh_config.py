@@ -24,7 +24,7 @@ from pathlib import Path
 
 import zenoh
 
-from hil.algorithms.base import ParameterError
+from hil.core import ParameterError
 
 MODES = ("peer", "client", "router")
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
