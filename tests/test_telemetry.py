@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from hil.core import ParameterError
+from hil.core import SCHEMA_VERSION, ParameterError
 from hil.telemetry import keys
 from hil.telemetry.publisher import TelemetryPublisher, to_json
 from hil.telemetry.zenoh_config import (
@@ -145,7 +145,7 @@ def test_plain_subscriber_receives_stats_state_and_pes(sessions):
     stats = samples["hil/lab/d1/stats"]
     assert str(stats.encoding) == "application/json"
     message = json.loads(stats.payload.to_bytes())
-    assert message["schema"] == keys.SCHEMA_VERSION
+    assert message["schema"] == SCHEMA_VERSION
     assert (message["station"], message["drive"], message["revolution"]) == ("lab", "d1", 7)
     assert message["pes_3sigma_pct"] == 4.5 and message["internals"] == {"gamma": 0.8}
     assert abs(message["time"] - t0) < 5

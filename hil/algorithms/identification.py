@@ -111,6 +111,8 @@ class SensitivityMeasurement(Compensator):
     seed : phases of excitation 0 (see :func:`multisine`)
     lines : relative line amplitudes of the multisines (see :func:`multisine`; default equal)
     excitations : number of multisines ``B >= 1`` (see above)
+    period : samples of one excitation period, a multiple ``m N`` of the sectors (default ``N``): lines at
+        ``k fs / (m N)`` fill a grid ``m`` times finer than the rotation harmonics; the RRO still cancels
     """
 
     name = "sensitivity"
@@ -118,10 +120,13 @@ class SensitivityMeasurement(Compensator):
     def __init__(self, info: DriveInfo, lookahead: int, channel: Channel = Channel.REF,
                  harmonics: Any = None, amplitude: float | None = None, revolutions: int = 8,
                  settle: int = 2, n_sigma: float = 3.0, seed: int | None = None, lines: Any = None,
-                 excitations: int = 1):
+                 excitations: int = 1, period: int | None = None):
         super().__init__(info, lookahead)
         self.channel = Channel(channel)
-        n = info.sectors
+        n = info.sectors if period is None else int(period)
+        if n < info.sectors or n % info.sectors:
+            raise ParameterError("period", period, f"a multiple of the sectors ({info.sectors}) [samples]")
+        self.period = n
         if excitations < 1:
             raise ParameterError("excitations", excitations, ">= 1 multisines")
         if revolutions < 1 or revolutions * excitations < 2:
@@ -151,7 +156,7 @@ class SensitivityMeasurement(Compensator):
         """First sample after the schedule (``None`` before the first call)."""
         if self.start is None:
             return None
-        return self.start + self._pes.shape[0] * (self.settle + self.revolutions) * self.info.sectors
+        return self.start + self._pes.shape[0] * (self.settle + self.revolutions) * self.period
 
     @property
     def done(self) -> bool:
@@ -160,11 +165,11 @@ class SensitivityMeasurement(Compensator):
 
     def _begin(self, first_sample: int) -> None:
         if self.start is None:
-            self.start = next_boundary(first_sample + self.lookahead, self.info.sectors)
+            self.start = next_boundary(first_sample + self.lookahead, self.period)
 
     def _slots(self, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Block (``2b``: +x_b, ``2b + 1``: -x_b, else outside) and kept-revolution index of each sample."""
-        rev = (samples - self.start) // self.info.sectors
+        rev = (samples - self.start) // self.period
         per_block = self.settle + self.revolutions
         block = np.where(rev < 0, -1, rev // per_block)
         return np.where(block < self._pes.shape[0], block, -1), rev % per_block - self.settle
@@ -177,7 +182,7 @@ class SensitivityMeasurement(Compensator):
         inside = block >= 0
         values = np.zeros(n)
         values[inside] = (1 - 2 * (block[inside] % 2)) * self.excitation[block[inside] // 2,
-                                                                          j[inside] % self.info.sectors]
+                                                                          j[inside] % self.period]
         return Injection(self.channel, first, values)
 
     def prime(self, first_sample: int) -> Injection:
@@ -191,7 +196,7 @@ class SensitivityMeasurement(Compensator):
             j = first_sample + np.arange(pes.size)
             block, p = self._slots(j)
             keep = (block >= 0) & (p >= 0)
-            self._pes[block[keep], p[keep], j[keep] % self.info.sectors] = pes[keep]
+            self._pes[block[keep], p[keep], j[keep] % self.period] = pes[keep]
             self._last = max(self._last, int(j[-1]))
         return self._injection(first_sample + self.lookahead, pes.size)
 
@@ -201,7 +206,7 @@ class SensitivityMeasurement(Compensator):
             raise IdentificationError("the measurement is not finished")
         if self._restored is not None:
             return self._restored
-        n, h = self.info.sectors, self.harmonics
+        n, h = self.period, self.harmonics
         spectra = np.fft.fft(self._pes, axis=-1)[..., h]  # NaN rows for incomplete revolutions
         x = np.fft.fft(self.excitation, axis=-1)[:, None, h]
         per_rev = ((spectra[1::2] - spectra[0::2]) / (2 * x)).reshape(-1, h.size)  # -H x = (pes+ - pes-) / 2
@@ -238,13 +243,13 @@ class SensitivityMeasurement(Compensator):
         measurement's revolutions serve as a first averaged error ``e_0`` too.
         """
         if not self.done or self._restored is not None:
-            return np.zeros((0, self.info.sectors))
-        pairs = ((self._pes[0::2] + self._pes[1::2]) / 2).reshape(-1, self.info.sectors)
+            return np.zeros((0, self.period))
+        pairs = ((self._pes[0::2] + self._pes[1::2]) / 2).reshape(-1, self.period)
         return pairs[np.all(np.isfinite(pairs), axis=1)]
 
     def _hz(self, harmonics: np.ndarray) -> str:
         more = f" and {harmonics.size - 6} more" if harmonics.size > 6 else ""
-        spin = self.info.spin_hz
+        spin = self.info.fs_hz / self.period
         return ", ".join(f"{k} ({k * spin:g} Hz)" for k in harmonics[:6]) + more
 
     def snapshot(self) -> dict[str, Any]:
@@ -258,7 +263,7 @@ class SensitivityMeasurement(Compensator):
         self._pes[:] = np.nan
 
     def internals(self) -> dict[str, Any]:
-        total = self._pes.shape[0] * (self.settle + self.revolutions) * self.info.sectors
+        total = self._pes.shape[0] * (self.settle + self.revolutions) * self.period
         seen = 0 if self.start is None else min(max(self._last + 1 - self.start, 0), total)
         return {"progress": seen / total, "amplitude": float(np.max(np.abs(self.excitation)))}
 

@@ -26,7 +26,7 @@ from typing import Any
 
 from hil.core import ParameterError
 
-VERBS = ("start", "stop", "hold", "resume", "reset", "status", "save", "load")
+VERBS = ("start", "stop", "hold", "resume", "reset", "status", "save", "load", "commission")
 DEFAULT_METHODS = ("ilc", "mfxlms", "arc")
 MAX_PAYLOAD = 65536
 _SLOT = re.compile(r"[a-z0-9_-]{1,64}")

@@ -2,7 +2,7 @@
 
 ::
 
-    hil/<station>/<drive>/state|stats|pes|link|alarm   telemetry (4 chunks)
+    hil/<station>/<drive>/state|stats|pes|link|alarm|model   telemetry (4 chunks)
     hil/<station>/<drive>/alive                        liveliness token
     hil/<station>/<drive>/cmd/<verb>                   command queryable (5 chunks)
 
@@ -19,7 +19,7 @@ from typing import NamedTuple
 from hil.core import ParameterError
 
 ROOT = "hil"
-TOPICS = ("state", "stats", "pes", "link", "alarm")
+TOPICS = ("state", "stats", "pes", "link", "alarm", "model")
 ALIVE = "alive"
 CMD = "cmd"
 

@@ -11,7 +11,7 @@ puts the messages on zenoh. Two queues sit in between:
   and zenoh itself drops rather than blocks (congestion control ``DROP``).
 
 JSON payloads (encoding ``application/json``) carry ``schema`` (=
-:data:`~hil.telemetry.keys.SCHEMA_VERSION`), ``time`` (Unix seconds, the
+:data:`~hil.core.SCHEMA_VERSION`), ``time`` (Unix seconds, the
 caller's if it gave one), ``station`` and ``drive`` beside the caller's fields;
 numpy values are welcome and NaN or inf are sent as ``null`` (strict JSON).
 The fields the monitor reads:
@@ -45,12 +45,12 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from hil.core import ParameterError
-from hil.telemetry.keys import SCHEMA_VERSION, alive_key, drive_prefix, topic_key
+from hil.core import SCHEMA_VERSION, ParameterError
+from hil.telemetry.keys import TOPICS, alive_key, drive_prefix, topic_key
 
 PES_DTYPE = "<f4"
 PES_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(f"{PES_DTYPE};unit=track")
-EVENTS = ("state", "alarm")
+EVENTS = ("state", "alarm", "model")
 
 
 def _json_default(value: Any) -> Any:
@@ -125,7 +125,7 @@ class TelemetryPublisher:
                 priority=zenoh.Priority.INTERACTIVE_HIGH if topic in EVENTS else zenoh.Priority.DATA,
                 reliability=zenoh.Reliability.RELIABLE,
             )
-            for topic in ("state", "stats", "pes", "link", "alarm")
+            for topic in TOPICS
         }
         self._queryable = session.declare_queryable(self._state_key, self._on_query)
         self._token = session.liveliness().declare_token(alive_key(station, drive))
@@ -141,6 +141,11 @@ class TelemetryPublisher:
     def alarm(self, alarm: Mapping[str, Any]) -> None:
         """Publish an alarm (never dropped)."""
         self._events.put(("alarm", self._stamp(alarm), None))
+        self._wake.set()
+
+    def model(self, model: Mapping[str, Any]) -> None:
+        """Publish the drive model in use (commissioned or loaded; never dropped)."""
+        self._events.put(("model", self._stamp(model), None))
         self._wake.set()
 
     def stats(self, stats: Mapping[str, Any]) -> None:

@@ -1,0 +1,332 @@
+"""Commissioning: measure a drive over the link and build its model file, within a PES budget.
+
+With the compensator's injection at zero it records a baseline (RRO per sector, the NRRO floor from
+the revolution-to-revolution spread, non-synchronous lines), then measures ``R`` (DAC channel) and
+``S`` (REF channel) with the ``+x / -x`` multisines of :mod:`.identification`: at the rotation
+harmonics (the validation data) and on a grid four times finer (the fit data), and fits a
+pole-zero model of each path (:func:`hil.model.rational.fit_path`). As Graham & de Callafon
+measured S, Shahsavari et al. identified the secondary path and Pérez-Arancibia et al. designed
+from an identified model, every design here starts from this measurement, not from a preset.
+
+PES budget (ours): each excitation is sized from what the drive answered to a smaller one, so
+that the excitation's PES has ``sigma_x = sqrt(ratio_used^2 - 1) x`` the baseline's sigma
+(``ratio_used`` = 3/4 of the budget's 3-sigma ratio, which leaves room for the NRRO's spread
+per revolution) and its peak plus the baseline's stays below 3/4 of the budget's ``|PES|``; the
+uncertainty target is then met by averaging more periods (amplitude traded for time). A
+revolution beyond the budget aborts commissioning at once (zero injection). The plan is a pure
+object: the runtime runs :attr:`Commissioning.step` (one compensator on one channel) until it is
+``done`` and calls :meth:`Commissioning.advance`, re-engaging when the channel changes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from hil.core import Channel, DriveInfo, HilError, ParameterError
+from hil.model.drive_model import DriveModelFile, PeriodicLine
+from hil.model.rational import fit_path
+from hil.model.response import FrequencyResponse, all_harmonics
+
+from .base import Compensator, Injection
+from .identification import IdentificationError, SensitivityMeasurement, next_boundary
+from .spectrum import baseline_statistics, detect_lines
+
+#: the fit grid is this many times finer than the rotation harmonics
+GRID = 4
+#: target relative standard error of each measured line (1 dB is 12 %, 10 deg is 0.17 rad)
+LINE_ERROR = 0.025
+#: the fit grid's lines may be noisier: the fit smooths them
+GRID_LINE_ERROR = 0.05
+#: largest validation error (RMS relative) of a fitted path we trust
+MAX_FIT_ERROR = 0.15
+#: largest median relative uncertainty of a measured response we trust
+MAX_UNCERTAINTY = 0.3
+#: amplitude growth per probe while the response is too small to size the excitation
+PROBE_GROWTH = 8.0
+PROBES = 6
+
+
+class CommissioningError(HilError, RuntimeError):
+    """Commissioning cannot produce a model it trusts: says which figure, and by how much."""
+
+
+@dataclass(frozen=True)
+class Budget:
+    """What commissioning may do to the PES, and how long it may take (drive time).
+
+    Parameters
+    ----------
+    pes_3sigma_ratio : PES 3-sigma of any revolution while measuring, at most this x the baseline's, > 1
+    pes_abs_max_track : |PES| of any sample below this [track], > 0
+    seconds : drive time for the whole commissioning, > 0
+    baseline_revolutions : revolutions of the zero-injection baseline, >= 16
+    """
+
+    pes_3sigma_ratio: float = 2.0
+    pes_abs_max_track: float = 0.5
+    seconds: float = 120.0
+    baseline_revolutions: int = 128
+
+    def __post_init__(self) -> None:
+        for name, ok, allowed in (("pes_3sigma_ratio", self.pes_3sigma_ratio > 1, "> 1"),
+                                  ("pes_abs_max_track", self.pes_abs_max_track > 0, "> 0 track"),
+                                  ("seconds", self.seconds > 0, "> 0 s of drive time"),
+                                  ("baseline_revolutions", self.baseline_revolutions >= 16, ">= 16")):
+            if not ok:
+                raise ParameterError(name, getattr(self, name), allowed)
+
+
+class BaselineCapture(Compensator):
+    """Zero injection; records ``revolutions`` whole revolutions of PES from the first boundary on."""
+
+    name = "baseline"
+
+    def __init__(self, info: DriveInfo, lookahead: int, revolutions: int, channel: Channel = Channel.DAC):
+        super().__init__(info, lookahead)
+        self.channel = Channel(channel)
+        self.pes = np.full((int(revolutions), info.sectors), np.nan)
+        self.start: int | None = None
+        self._last = -1
+
+    @property
+    def done(self) -> bool:
+        return self.start is not None and self._last >= self.start + self.pes.size - 1
+
+    def process(self, first_sample: int, pes: np.ndarray) -> Injection:
+        if self.start is None:
+            self.start = next_boundary(first_sample, self.info.sectors)
+        j = first_sample + np.arange(len(pes))
+        keep = (j >= self.start) & (j < self.start + self.pes.size)
+        self.pes.reshape(-1)[j[keep] - self.start] = np.asarray(pes, dtype=float)[keep]
+        self._last = max(self._last, int(j[-1])) if len(pes) else self._last
+        return Injection(self.channel, first_sample + self.lookahead, np.zeros(len(pes)))
+
+    def snapshot(self) -> dict[str, Any]:
+        return {}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        pass
+
+
+def excitation_response(response: FrequencyResponse, excitation: np.ndarray) -> np.ndarray:
+    """The PES an excitation (one period, rows: excitations) causes through ``-H``, from a response estimate.
+
+    ``response`` may be on a coarser grid than the excitation's period: ``|H|`` and the phase are
+    interpolated over frequency.
+    """
+    x = np.atleast_2d(excitation)
+    period = x.shape[1]
+    k = np.arange(period // 2 + 1)
+    f = k * response.fs_hz / period
+    mag = np.interp(f, response.freq_hz, np.abs(response.values))
+    phase = np.interp(f, response.freq_hz, np.unwrap(np.angle(response.values)))
+    h = mag * np.exp(1j * phase)
+    h[0] = 0.0
+    return -np.fft.irfft(np.fft.rfft(x, axis=1) * h, n=period, axis=1)
+
+
+class Commissioning:
+    """The commissioning plan for one drive (see the module doc).
+
+    Parameters
+    ----------
+    info, lookahead : the drive, and the look-ahead the steps run at
+    budget : :class:`Budget`
+    amplitude : largest excitation peak allowed on each channel, as a fraction of its full scale (0, 1]
+    """
+
+    def __init__(self, info: DriveInfo, lookahead: int, budget: Budget | None = None, amplitude: float = 0.5):
+        if not 0 < amplitude <= 1:
+            raise ParameterError("amplitude", amplitude, "(0, 1] of the channel's full scale")
+        self.info, self.lookahead = info, int(lookahead)
+        self.budget = budget or Budget()
+        self.amplitude = float(amplitude)
+        self.stage = "baseline"
+        self.step: Compensator = BaselineCapture(info, self.lookahead, self.budget.baseline_revolutions)
+        self.samples = 0  # drive samples seen while commissioning
+        self.pes_3sigma_max = 0.0  # worst revolution while exciting [track]
+        self.pes_abs_max = 0.0
+        self.error: str | None = None
+        self.baseline = None
+        self.responses: dict[str, FrequencyResponse] = {}
+        self._probe: dict[Channel, tuple[float, int]] = {}  # channel -> (amplitude, probes so far)
+        self._order = [Channel.DAC, Channel.REF]
+        self._result: DriveModelFile | None = None
+
+    # ---- what the runtime calls ------------------------------------------------------------
+    @property
+    def finished(self) -> bool:
+        return self._result is not None or self.error is not None
+
+    def revolution(self, pes: np.ndarray) -> str | None:
+        """Account for one whole revolution of PES; returns why the budget is broken (then abort), else None."""
+        self.samples += pes.size
+        if self.baseline is None:
+            return None
+        s3, peak = 3 * float(np.std(pes)), float(np.max(np.abs(pes)))
+        self.pes_3sigma_max, self.pes_abs_max = max(self.pes_3sigma_max, s3), max(self.pes_abs_max, peak)
+        limit = self.budget.pes_3sigma_ratio * self.baseline.pes_3sigma
+        if s3 > limit:
+            return (f"PES 3-sigma {100 * s3:.2f} % > budget {100 * limit:.2f} % "
+                    f"({self.budget.pes_3sigma_ratio:g} x baseline)")
+        if peak >= self.budget.pes_abs_max_track:
+            return f"|PES| {peak:.3f} track >= budget {self.budget.pes_abs_max_track:g} track"
+        if self.samples > self.budget.seconds * self.info.fs_hz:
+            return f"drive time {self.samples / self.info.fs_hz:.1f} s > budget {self.budget.seconds:g} s"
+        return None
+
+    def abort(self, why: str) -> None:
+        self.error = why
+
+    def advance(self) -> bool:
+        """Take a finished step and plan the next; True when :attr:`step` changed."""
+        if self.finished or not getattr(self.step, "done", False):
+            return False
+        try:
+            self._advance()
+        except (CommissioningError, IdentificationError, ParameterError) as exc:
+            self.error = f"{self.stage}: {exc}"
+        return True
+
+    def result(self) -> DriveModelFile:
+        if self.error is not None:
+            raise CommissioningError(self.error)
+        if self._result is None:
+            raise CommissioningError(f"not finished (at {self.stage})")
+        return self._result
+
+    def progress(self) -> dict[str, Any]:
+        return {"stage": self.stage, "seconds": round(self.samples / self.info.fs_hz, 2),
+                "pes_3sigma_max_pct": round(100 * self.pes_3sigma_max, 4), "pes_abs_max_track": self.pes_abs_max,
+                "error": self.error or ""}
+
+    # ---- the plan ----------------------------------------------------------------------------
+    def _advance(self) -> None:
+        step = self.step
+        if isinstance(step, BaselineCapture):
+            self.baseline = baseline_statistics(step.pes)
+            self._baseline_pes = step.pes
+            self._next_probe(self._order[0], None)
+            return
+        channel = step.channel
+        key = "s" if channel is Channel.REF else "r"
+        if self.stage.startswith("probe"):
+            try:
+                measured = step.result()
+            except IdentificationError:
+                measured = None
+            if measured is None or self._too_small(step, measured):
+                self._next_probe(channel, measured)
+                return
+            self._start(f"{key}_harmonics", self._sized(channel, measured, all_harmonics(self.info.sectors),
+                                                        self.info.sectors, LINE_ERROR))
+            return
+        if self.stage.endswith("_harmonics"):
+            self.responses[f"{key}_measured"] = step.result()
+            grid = np.arange(1, GRID * self.info.sectors // 2 + 1)
+            self._start(f"{key}_grid", self._sized(channel, step.result(), grid[grid % GRID != 0],
+                                                   GRID * self.info.sectors, GRID_LINE_ERROR))
+            return
+        self.responses[f"{key}_grid"] = step.result()
+        rest = [c for c in self._order if f"{'s' if c is Channel.REF else 'r'}_grid" not in self.responses]
+        if rest:
+            self._next_probe(rest[0], None)
+        else:
+            self._result = self._build()
+
+    def _start(self, stage: str, step: Compensator) -> None:
+        self.stage, self.step = stage, step
+
+    def _next_probe(self, channel: Channel, measured: FrequencyResponse | None) -> None:
+        """An equal-line multisine, first of 2 LSB peak, then larger until the response can be sized."""
+        lsb, full = self.info.lsb(channel), self.amplitude * self.info.full_scale(channel)
+        amp, tries = self._probe.get(channel, (2 * lsb / PROBE_GROWTH, 0))
+        if tries >= PROBES or amp >= full:
+            raise CommissioningError(f"the PES did not respond to the {channel.name} excitation up to "
+                                     f"{amp:.3g} ({amp / self.info.full_scale(channel):.0%} of full scale)")
+        amp = min(full, amp * (PROBE_GROWTH if measured is None else self._growth(channel, measured, amp)))
+        self._probe[channel] = (amp, tries + 1)
+        self._start(f"probe_{channel.name.lower()}", SensitivityMeasurement(
+            self.info, self.lookahead, channel, amplitude=amp, revolutions=2, excitations=2, settle=1,
+            seed=tries))
+
+    def _target_sigma(self) -> float:
+        ratio = 1 + 0.75 * (self.budget.pes_3sigma_ratio - 1)
+        return float(np.sqrt(ratio ** 2 - 1) * self.baseline.pes_3sigma / 3)
+
+    def _growth(self, channel: Channel, measured: FrequencyResponse, amp: float) -> float:
+        sigma = float(np.std(excitation_response(measured, self.step.excitation)))
+        return float(np.clip(self._target_sigma() / max(sigma, 1e-300), 1.0, PROBE_GROWTH))
+
+    def _too_small(self, step: SensitivityMeasurement, measured: FrequencyResponse) -> bool:
+        """The probe's PES answer is too weak to size the excitation from (or too uncertain)."""
+        sigma = float(np.std(excitation_response(measured, step.excitation)))
+        return sigma < 0.1 * self._target_sigma() or float(np.median(measured.relative_uncertainty)) > 1.0
+
+    def _sized(self, channel: Channel, estimate: FrequencyResponse, harmonics: np.ndarray, period: int,
+               line_error: float) -> SensitivityMeasurement:
+        """A shaped multisine at the amplitude the budget allows, averaged long enough for ``line_error``."""
+        f = harmonics * self.info.fs_hz / period
+        mag = np.interp(f, estimate.freq_hz, np.abs(estimate.values))
+        unc = np.interp(f, estimate.freq_hz, estimate.relative_uncertainty)
+        lines = (1 + unc) / np.maximum(mag, 1e-12 * mag.max())  # equal PES lines (shaped_lines, interpolated)
+        full = self.amplitude * self.info.full_scale(channel)
+        probe = SensitivityMeasurement(self.info, self.lookahead, channel, harmonics, amplitude=full,
+                                       revolutions=2, settle=1, lines=lines, period=period)
+        pes = excitation_response(estimate, probe.excitation)
+        sigma, peak = float(np.std(pes)), float(np.max(np.abs(pes)))
+        room = 0.75 * self.budget.pes_abs_max_track - float(np.max(np.abs(self._baseline_pes)))
+        if room <= 0:
+            raise CommissioningError(f"the baseline alone reaches |PES| {np.max(np.abs(self._baseline_pes)):.3f} "
+                                     f"track: no room under the budget's {self.budget.pes_abs_max_track:g} track")
+        scale = min(1.0, self._target_sigma() / sigma, room / peak)
+        # amplitude traded for time: periods needed for line_error at every line, from the baseline's noise
+        noise = self._line_noise(f, period)  # std of one period's DFT line of the PES noise, per line
+        signal = np.abs(np.fft.rfft(pes * scale, axis=1))[:, harmonics].min(axis=0)
+        pairs = int(np.ceil(np.max((noise / (np.sqrt(2) * signal * line_error)) ** 2)))
+        excitations = 4
+        revolutions = max(2, -(-pairs // excitations))
+        left = self.budget.seconds * self.info.fs_hz - self.samples
+        per_rev = 2 * excitations * period
+        revolutions = int(min(revolutions, max(2, (0.45 * left - 2 * excitations * period) // per_rev)))
+        return SensitivityMeasurement(self.info, self.lookahead, channel, harmonics, amplitude=scale * full,
+                                      revolutions=revolutions, settle=1, lines=lines, period=period,
+                                      excitations=excitations, seed=7)
+
+    def _line_noise(self, freq_hz: np.ndarray, period: int) -> np.ndarray:
+        """Std of the PES noise's DFT line over one excitation period, interpolated from the baseline."""
+        revs = self._baseline_pes - self._baseline_pes.mean(axis=0)
+        n = self.info.sectors
+        spec = np.fft.rfft(revs, axis=1)
+        power = np.mean(np.abs(spec) ** 2, axis=0) * revs.shape[0] / (revs.shape[0] - 1)  # per bin, one revolution
+        f = np.arange(power.size) * self.info.fs_hz / n
+        return np.sqrt(np.interp(freq_hz, f[1:], power[1:]) * period / n)  # a longer period gathers more samples
+
+    def _build(self) -> DriveModelFile:
+        r = self.responses
+        fs = self.info.fs_hz
+        r_model = fit_path(r["r_grid"], r["r_measured"], delay=1)
+        s_model = fit_path(r["s_grid"], r["s_measured"], delay=0)
+        for name, model, meas in (("R", r_model, r["r_measured"]), ("S", s_model, r["s_measured"])):
+            if not model.validation_error <= MAX_FIT_ERROR:
+                raise CommissioningError(f"fitted {name} misses its validation data by {model.validation_error:.1%} "
+                                         f"RMS (trusted up to {MAX_FIT_ERROR:.0%})")
+            u = float(np.median(meas.relative_uncertainty))
+            if not u <= MAX_UNCERTAINTY:
+                raise CommissioningError(f"measured {name} too uncertain: median relative uncertainty {u:.1%} "
+                                         f"(trusted up to {MAX_UNCERTAINTY:.0%})")
+        b = self.baseline
+        lines = tuple(PeriodicLine(float(ln.freq_hz), float(ln.period_samples), float(ln.amplitude_track))
+                      for ln in detect_lines(self._baseline_pes.ravel(), self.info.sectors, fs))
+        return DriveModelFile(
+            info=self.info, rro=b.rro, baseline_pes_3sigma=b.pes_3sigma, floor_3sigma=b.floor_3sigma,
+            rro_line_noise=b.line_noise, s_measured=r["s_measured"], r_measured=r["r_measured"],
+            s_grid=r["s_grid"], r_grid=r["r_grid"], s_model=s_model, r_model=r_model, lines=lines,
+            commissioning={"seconds": self.samples / fs, "pes_3sigma_max_track": self.pes_3sigma_max,
+                           "pes_abs_max_track": self.pes_abs_max,
+                           "budget_pes_3sigma_ratio": self.budget.pes_3sigma_ratio,
+                           "budget_pes_abs_max_track": self.budget.pes_abs_max_track,
+                           "baseline_revolutions": self.budget.baseline_revolutions})
