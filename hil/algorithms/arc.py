@@ -83,9 +83,12 @@ PENALTY_ROWS = 5  # data rows of the inverse QR-RLS per pseudo-row of the margin
 
 
 def _plant_of(plant: Any, lookahead: int, fit_order: int) -> Plant:
-    """``G_hat`` from a Plant, a DriveModel or a measured process sensitivity R."""
+    """``G_hat`` from a Plant, a drive model file (its fitted R), a DriveModel or a measured R."""
     if isinstance(plant, Plant):
         return plant
+    if hasattr(plant, "r_model"):  # a commissioned DriveModelFile: G_hat = -R z^-L
+        r = plant.r_model
+        return Plant(r.zeros, r.poles, -r.gain, lookahead + r.delay, lookahead, r.fs_hz)
     if isinstance(plant, dict):
         plant = FrequencyResponse.from_dict(plant)
     if isinstance(plant, FrequencyResponse):
@@ -476,6 +479,7 @@ class ArcCompensator(Compensator):
 
     def internals(self) -> dict[str, Any]:
         return {
+            **getattr(self, "margins", {}),  # the design's, on the commissioned model (registry.build)
             "q_norm": float(np.linalg.norm(self.theta)),
             "q_bound": self.q_bound,
             "t_peak": self._t_scale(self.theta)[1],

@@ -10,7 +10,7 @@ from an identified model, every design here starts from this measurement, not fr
 
 PES budget (ours): each excitation is sized from what the drive answered to a smaller one, so
 that the excitation's PES has ``sigma_x = sqrt(ratio_used^2 - 1) x`` the baseline's sigma
-(``ratio_used`` = 3/4 of the budget's 3-sigma ratio, which leaves room for the NRRO's spread
+(``ratio_used`` = 30 % of the way to the budget's 3-sigma ratio, which leaves room for the NRRO's spread
 per revolution) and its peak plus the baseline's stays below 3/4 of the budget's ``|PES|``; the
 uncertainty target is then met by averaging more periods (amplitude traded for time). A
 revolution beyond the budget aborts commissioning at once (zero injection). The plan is a pure
@@ -224,6 +224,11 @@ class Commissioning:
             self._start(f"{key}_harmonics", self._sized(channel, measured, all_harmonics(self.info.sectors),
                                                         self.info.sectors, LINE_ERROR))
             return
+        if self.stage.endswith("_harmonics") and not self.stage.startswith("refine"):
+            first = step.result()  # shaped by the probe, whose high lines may have been lost in the noise
+            self._start(f"refine_{key}_harmonics", self._sized(channel, first, all_harmonics(self.info.sectors),
+                                                               self.info.sectors, LINE_ERROR))
+            return
         if self.stage.endswith("_harmonics"):
             self.responses[f"{key}_measured"] = step.result()
             grid = np.arange(1, GRID * self.info.sectors // 2 + 1)
@@ -241,9 +246,9 @@ class Commissioning:
         self.stage, self.step = stage, step
 
     def _next_probe(self, channel: Channel, measured: FrequencyResponse | None) -> None:
-        """An equal-line multisine, first of 2 LSB peak, then larger until the response can be sized."""
+        """An equal-line multisine, first of one LSB peak, then larger until the response can be sized."""
         lsb, full = self.info.lsb(channel), self.amplitude * self.info.full_scale(channel)
-        amp, tries = self._probe.get(channel, (2 * lsb / PROBE_GROWTH, 0))
+        amp, tries = self._probe.get(channel, (lsb / PROBE_GROWTH, 0))
         if tries >= PROBES or amp >= full:
             raise CommissioningError(f"the PES did not respond to the {channel.name} excitation up to "
                                      f"{amp:.3g} ({amp / self.info.full_scale(channel):.0%} of full scale)")
@@ -254,7 +259,7 @@ class Commissioning:
             seed=tries))
 
     def _target_sigma(self) -> float:
-        ratio = 1 + 0.75 * (self.budget.pes_3sigma_ratio - 1)
+        ratio = 1 + 0.3 * (self.budget.pes_3sigma_ratio - 1)
         return float(np.sqrt(ratio ** 2 - 1) * self.baseline.pes_3sigma / 3)
 
     def _growth(self, channel: Channel, measured: FrequencyResponse, amp: float) -> float:
@@ -264,7 +269,7 @@ class Commissioning:
     def _too_small(self, step: SensitivityMeasurement, measured: FrequencyResponse) -> bool:
         """The probe's PES answer is too weak to size the excitation from (or too uncertain)."""
         sigma = float(np.std(excitation_response(measured, step.excitation)))
-        return sigma < 0.1 * self._target_sigma() or float(np.median(measured.relative_uncertainty)) > 1.0
+        return sigma < 0.1 * self._target_sigma()
 
     def _sized(self, channel: Channel, estimate: FrequencyResponse, harmonics: np.ndarray, period: int,
                line_error: float) -> SensitivityMeasurement:
@@ -292,9 +297,16 @@ class Commissioning:
         left = self.budget.seconds * self.info.fs_hz - self.samples
         per_rev = 2 * excitations * period
         revolutions = int(min(revolutions, max(2, (0.45 * left - 2 * excitations * period) // per_rev)))
-        return SensitivityMeasurement(self.info, self.lookahead, channel, harmonics, amplitude=scale * full,
-                                      revolutions=revolutions, settle=1, lines=lines, period=period,
-                                      excitations=excitations, seed=7)
+        for _ in range(4):  # the wire's rounding changes the excitation: check the one that will be sent
+            step = SensitivityMeasurement(self.info, self.lookahead, channel, harmonics, amplitude=scale * full,
+                                          revolutions=revolutions, settle=1, lines=lines, period=period,
+                                          excitations=excitations, seed=7)
+            pes = excitation_response(estimate, step.excitation)
+            over = max(float(np.std(pes, axis=1).max()) / self._target_sigma(), float(np.max(np.abs(pes))) / room)
+            if over <= 1.0:
+                return step
+            scale /= 1.1 * over
+        raise CommissioningError(f"no {channel.name} excitation fits the budget (predicted {over:.2f} x over)")
 
     def _line_noise(self, freq_hz: np.ndarray, period: int) -> np.ndarray:
         """Std of the PES noise's DFT line over one excitation period, interpolated from the baseline."""
@@ -323,7 +335,7 @@ class Commissioning:
                       for ln in detect_lines(self._baseline_pes.ravel(), self.info.sectors, fs))
         return DriveModelFile(
             info=self.info, rro=b.rro, baseline_pes_3sigma=b.pes_3sigma, floor_3sigma=b.floor_3sigma,
-            rro_line_noise=b.line_noise, s_measured=r["s_measured"], r_measured=r["r_measured"],
+            rro_line_noise=b.harmonic_stderr, s_measured=r["s_measured"], r_measured=r["r_measured"],
             s_grid=r["s_grid"], r_grid=r["r_grid"], s_model=s_model, r_model=r_model, lines=lines,
             commissioning={"seconds": self.samples / fs, "pes_3sigma_max_track": self.pes_3sigma_max,
                            "pes_abs_max_track": self.pes_abs_max,

@@ -122,7 +122,7 @@ from .adaptive_filters import AdaptiveFilter, Lms, Nlms, Rls
 from .base import Compensator, Injection
 
 if TYPE_CHECKING:
-    from firmware_sim.model import DriveModel
+    from hil.model.drive_model import DriveModelFile as DriveModel
 
 ALGORITHMS = ("mfxlms", "lms", "nlms", "rls")
 MAX_BLOCK = 40
@@ -187,8 +187,11 @@ def filtered_regressor_table(harmonics: np.ndarray, sectors: int, response: np.n
     return table
 
 
-def process_sensitivity_system(model: DriveModel) -> control.StateSpace:
-    """``R = G/(1 + C_F G)`` (7) as a discrete state space, from the model's plant and controller."""
+def process_sensitivity_system(model: Any) -> control.StateSpace:
+    """``R = G/(1 + C_F G)`` (7) as a discrete state space: the fitted path of a drive model file, or
+    the closed loop of a model's plant and controller."""
+    if hasattr(model, "r_model"):
+        return model.r_model.state_space()
     return control.feedback(model.plant, model.controller)
 
 
@@ -544,8 +547,9 @@ class MfxLmsCompensator(Compensator):
     step_weights
         Per-harmonic factors on the step, in (0, 1] (LMS and NLMS; e.g.
         :func:`robust_step_weights`); default 1.
-    rho, v_d
-        Step-size law: ``rho > 0`` [1/track^2] (default ``mu_ub / v_d``), ``v_d >= 0`` [track^2].
+    rho, v_d, band
+        Step-size law: ``rho > 0`` [1/track^2] (default ``mu_ub / (band v_d)``: full step above
+        ``V^ub = (1 + band) v_d``), ``v_d >= 0`` [track^2], ``band > 0``.
     v_h_revolutions
         Revolutions of the moving window of ``V_h`` (integer >= 1, default 1).
     forgetting, delta
@@ -577,7 +581,8 @@ class MfxLmsCompensator(Compensator):
     def __init__(self, info: DriveInfo, lookahead: int, model: Any,
                  harmonics: str | list[int] | None = None, groups: list | None = None,
                  algorithm: str = "mfxlms", mu_ub: float | None = None, rho: float | None = None,
-                 step_weights: np.ndarray | None = None, v_d: float = 0.0, v_h_revolutions: int = 1,
+                 step_weights: np.ndarray | None = None, v_d: float = 0.0, band: float = 1.0,
+                 v_h_revolutions: int = 1,
                  forgetting: float = 1.0, delta: float = 1.0, update_block: int = MAX_BLOCK,
                  identification: bool = False, id_init_revolutions: int = 10, id_probe: float = 0.0,
                  id_order: int | None = None, id_forgetting: float = 1.0, id_delta: float = 1e8,
@@ -625,8 +630,10 @@ class MfxLmsCompensator(Compensator):
         if algorithm != "rls" and not 0 < self.mu_ub * self.step_scale < self.step_bound:
             raise ParameterError("mu_ub", mu_ub, f"(0, {self.step_bound / self.step_scale:.4g}) (2/lambda_max, "
                                  f"B = {update_block})")
+        if not band > 0:
+            raise ParameterError("band", band, "> 0 (V^ub = (1 + band) V^d)")
         if rho is None:
-            rho = self.mu_ub / self.v_d if self.v_d > 0 else np.inf
+            rho = self.mu_ub / (band * self.v_d) if self.v_d > 0 else np.inf
         if not rho > 0:
             raise ParameterError("rho", rho, "> 0")
         self.rho = float(rho)
@@ -651,7 +658,7 @@ class MfxLmsCompensator(Compensator):
         self.id_init_revolutions, self.id_probe = int(id_init_revolutions), float(id_probe)
         self.id_revolutions = id_revolutions
         self._identified = self.identifier is None or self.id_init_revolutions == 0
-        can_filter = hasattr(model, "plant") and self.identifier is None
+        can_filter = (hasattr(model, "plant") or hasattr(model, "r_model")) and self.identifier is None
         if exact_filter and not can_filter:
             raise ParameterError("exact_filter", True, "only with a DriveModel and no identification")
         self._r_filter = (BlockFilter(process_sensitivity_system(model), update_block)
@@ -824,6 +831,7 @@ class MfxLmsCompensator(Compensator):
         return ebar
 
     def _end_of_revolution(self) -> None:
+        identified = self.identifying  # this revolution was identified (before it is counted)
         self._revolution += 1
         self._v_sum = float(self._v_buf.sum())
         complete = self._acc_n == self.info.sectors
@@ -835,7 +843,7 @@ class MfxLmsCompensator(Compensator):
             u = cu[h:] - 1j * cu[:h]
             self._check(e, u)
         self._acc_u[:], self._acc_n = 0.0, 0
-        if self.identifying:
+        if identified:
             if self._revolution >= self.id_init_revolutions:
                 if not self._identified and self._guard:
                     self._guard.reset()

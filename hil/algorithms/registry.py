@@ -1,4 +1,4 @@
-"""Methods by name, built from a command's parameters (``{"method": "ilc", "gamma": 0.8}``)."""
+"""Methods by name, built from a command's parameters (``{"method": "ilc", "gamma": 0.8}``) and the drive model."""
 
 from __future__ import annotations
 
@@ -7,31 +7,23 @@ import inspect
 from typing import Any
 
 from hil.core import DriveInfo, ParameterError
+from hil.model.drive_model import DriveModelFile
 
 from .base import Compensator
 
 #: method name -> (module, class); imported when first used
 CLASSES = {"ilc": ("hil.algorithms.ilc", "IlcCompensator"), "mfxlms": ("hil.algorithms.mfxlms", "MfxLmsCompensator"),
            "arc": ("hil.algorithms.arc", "ArcCompensator")}
-#: constructor arguments taken from the drive's stated model when a command leaves them out
-MODEL_ARGUMENTS = ("plant", "model")
+#: methods that cannot run without a commissioned drive model (ILC measures S itself when it has none)
+NEEDS_MODEL = ("mfxlms", "arc")
 #: short names operators use, mapped to constructor arguments
 ALIASES = {"gamma": "step_size", "m": "revolutions"}
+#: design options that are not constructor arguments
+DESIGN_OPTIONS = {"arc": ("periods_hz", "margin_floor")}
 
 
 def methods() -> tuple[str, ...]:
     return tuple(CLASSES)
-
-
-def drive_model(info: DriveInfo, preset: str | None = None):
-    """The drive's model from its preset: the one it names in DRIVE_INFO, or a user's preset file."""
-    from firmware_sim.model import DriveModel
-    from firmware_sim.preset import PresetError, load_preset
-
-    try:
-        return DriveModel.from_preset(load_preset(preset or info.preset))
-    except PresetError as exc:
-        raise ParameterError("preset", preset or info.preset, f"a known preset or a .toml file ({exc})") from exc
 
 
 def compensator_class(method: str) -> type[Compensator]:
@@ -41,25 +33,40 @@ def compensator_class(method: str) -> type[Compensator]:
     return getattr(importlib.import_module(module), name)
 
 
-def build(method: str, info: DriveInfo, lookahead: int, params: dict[str, Any]) -> Compensator:
-    """A compensator for ``method``; unknown methods or parameters raise :class:`ParameterError`."""
+def build(method: str, info: DriveInfo, lookahead: int, params: dict[str, Any],
+          model: DriveModelFile | None = None) -> Compensator:
+    """A compensator for ``method``, designed from ``model`` (:mod:`.design`) with ``params`` overriding.
+
+    Unknown methods or parameters, a missing model, or a design below its margin floor raise
+    :class:`ParameterError`.
+    """
+    from .design import DESIGNS, MARGIN_FLOOR, arc_margins, check_margins
+
     cls = compensator_class(method)
     allowed = [p for p in inspect.signature(cls).parameters if p not in ("info", "lookahead")]
-    kwargs = {}
-    given = {}
+    options = DESIGN_OPTIONS.get(method, ())
+    kwargs, given, design_opts = {}, {}, {}
     for key, value in params.items():
         name = ALIASES.get(key, key)
-        if name not in allowed and name != "preset":
-            raise ParameterError(key, value, "one of " + ", ".join(sorted(allowed + ["preset"])))
+        if name in options:
+            design_opts[name] = value
+            continue
+        if name not in allowed:
+            raise ParameterError(key, value, "one of " + ", ".join(sorted(allowed + list(options))))
         kwargs[name] = value
         given[name] = key
-    preset = kwargs.pop("preset", None) if "preset" not in allowed else None
-    for name in MODEL_ARGUMENTS:
-        if name in allowed and name not in kwargs:
-            kwargs[name] = drive_model(info, preset)
+    if model is None and method in NEEDS_MODEL:
+        raise ParameterError("model", None, f"a commissioned drive model for {method}: run `commission` first, "
+                             "or give one (hil run --model FILE)")
+    floor = design_opts.pop("margin_floor", MARGIN_FLOOR)
     try:
-        return cls(info, lookahead, **kwargs)
+        defaults = {} if model is None else DESIGNS[method](model, info, lookahead, **design_opts)
+        comp = cls(info, lookahead, **{**defaults, **kwargs})
     except ParameterError as exc:  # name the field as the operator spelled it
         raise ParameterError(given.get(exc.field, exc.field), exc.value, exc.allowed) from exc
     except TypeError as exc:
         raise ParameterError("params", params, f"valid arguments of {method} ({exc})") from exc
+    if method == "arc" and model is not None:
+        comp.margins = arc_margins(comp.design, model)
+        check_margins(comp.margins, tuple(floor))
+    return comp

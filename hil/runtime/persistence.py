@@ -97,6 +97,11 @@ class StateStore:
             raise ParameterError("drive_key", drive_key, "1-128 of [A-Za-z0-9._-], not starting with . - _")
         return self.directory / f"{drive_key}.json"
 
+    def model_path(self, drive_key: str) -> Path:
+        """Where the drive's commissioned model is kept (:class:`hil.model.drive_model.DriveModelFile`)."""
+        self.path(drive_key)  # validates the key
+        return self.directory / f"{drive_key}.model.npz"
+
     def save(self, drive_key: str, info: DriveInfo, method: str, state: dict[str, Any]) -> Path:
         """Save ``state`` learned by ``method`` on drive ``info``; returns the file written."""
         path = self.path(drive_key)

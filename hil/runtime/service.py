@@ -41,9 +41,11 @@ import numpy as np
 
 from hil.algorithms import registry
 from hil.algorithms.base import Compensator, ZeroInjection
+from hil.algorithms.commissioning import Budget, Commissioning, CommissioningError
 from hil.algorithms.stats import RevolutionAccumulator, harmonic_amplitudes, three_sigma_pct
 from hil.commands.protocol import VERBS, CommandError, make_reply
 from hil.core import SCHEMA_VERSION, Channel, ParameterError
+from hil.model.drive_model import DriveModelFile, ModelFileError
 from hil.protocol.link import Link
 
 from .loop import CompensatorLoop, LinkFault
@@ -51,6 +53,8 @@ from .persistence import StateError, StateStore
 from .safety import SafetyLimits
 
 RUNNING = ("identifying", "learning", "adapting")
+#: parameters of the ``commission`` verb: the :class:`Budget` fields and the excitation's largest amplitude
+COMMISSION_PARAMS = ("pes_3sigma_ratio", "pes_abs_max_track", "seconds", "baseline_revolutions", "amplitude")
 HISTORY_LIMIT = 4096  #: revolutions of per-revolution stats kept in :attr:`Service.history` (~1 KB each)
 
 
@@ -198,7 +202,8 @@ class Service:
     def __init__(self, link: Link, station: str = "local", drive: str = "d0", publisher=None, commands=None,
                  store: StateStore | None = None, recorder=None, lookahead: int | None = None,
                  stats_window: int = 16, progress: bool = False, limits: SafetyLimits | None = None,
-                 policy: FaultPolicy | None = None, reopen: Callable[[], Link] | None = None):
+                 policy: FaultPolicy | None = None, reopen: Callable[[], Link] | None = None,
+                 model: DriveModelFile | None = None):
         self.policy = policy or FaultPolicy()
         self.reopen = reopen
         for method in registry.methods():  # import them now: a first start must not stall the engaged link
@@ -234,8 +239,31 @@ class Service:
         self._autosaver = _Autosaver(store) if store is not None and self.policy.autosave_revolutions else None
         self._saved_rev = self._revolutions = 0  # revolutions seen (monotonic across reconnections)
         self.loop.on_injection = self._record_injection
+        #: the drive model the methods are designed from (commissioned, loaded from the state directory or given)
+        self.model: DriveModelFile | None = None
+        self.commissioning: Commissioning | None = None  # the plan while commissioning runs
         self._engage(ZeroInjection(self.info, self.loop.lookahead, Channel.DAC), ramp_in=False)
         self._publish_state()
+        self.use_model(model if model is not None else self._stored_model())
+
+    def _stored_model(self) -> DriveModelFile | None:
+        """The model commissioned earlier on this drive, from the state directory (one of another drive: none)."""
+        path = self.store.model_path(self.drive_key) if self.store is not None else None
+        if path is None or not path.exists():
+            return None
+        try:
+            return DriveModelFile.load(path, self.info)
+        except ModelFileError as exc:
+            self._emit("alarm", {"alarm": f"stored drive model not used: {exc}", "state": self.state,
+                                 "revolution": self.status.revolution})
+            return None
+
+    def use_model(self, model: DriveModelFile | None) -> None:
+        """Design the methods from ``model`` (refused if it is another drive's); published in telemetry."""
+        if model is not None:
+            model.check_drive(self.info)
+            self._emit("model", model.summary())
+        self.model = model
 
     # ---- state -------------------------------------------------------------------------------
     @property
@@ -310,7 +338,7 @@ class Service:
         if not isinstance(method, str) or method not in registry.methods():
             raise ParameterError("method", method, " | ".join(registry.methods()))
         try:
-            comp = registry.build(method, self.info, self.loop.lookahead, params)  # validates; nothing changed yet
+            comp = registry.build(method, self.info, self.loop.lookahead, params, self.model)  # nothing changed yet
         except ParameterError:
             raise
         except Exception as exc:  # noqa: BLE001 - a value the method's checks did not foresee
@@ -328,7 +356,61 @@ class Service:
         self.status.params = params
         return {"method": method, "restored": restored}
 
+    def _cmd_commission(self, params: dict) -> dict:
+        if self.state not in ("idle", "stopped", "fault") or self.transition is not None:
+            raise CommandError("state", "idle | stopped | fault", f"cannot commission while {self.state}")
+        unknown = sorted(set(params) - set(COMMISSION_PARAMS))
+        if unknown:
+            raise ParameterError(unknown[0], params[unknown[0]], "one of " + ", ".join(COMMISSION_PARAMS))
+        amplitude = params.pop("amplitude", 0.5)
+        plan = Commissioning(self.info, self.loop.lookahead, Budget(**params), amplitude)
+        self.commissioning = plan
+        self.guard = Guard(baseline=self.guard.baseline)
+        self._ramp_to(Transition(plan.step, "commissioning", "commission"))
+        return {"stage": plan.stage, "budget": dict(vars(plan.budget)), "amplitude": amplitude}
+
+    def commission(self, params: dict[str, Any] | None = None,
+                   progress: Callable[[dict], None] | None = None) -> DriveModelFile:
+        """Run the ``commission`` verb to its end (serving the link); the model, or CommissioningError."""
+        reply = self.request("commission", params or {})
+        if not reply["ok"]:
+            raise CommissioningError(reply["error"]["message"])
+        last = [None]
+
+        def done(s: Service) -> bool:
+            if progress is not None and s.commissioning is not None and s.commissioning.stage != last[0]:
+                last[0] = s.commissioning.stage
+                progress(s.commissioning.progress())
+            return s.commissioning is None and s.transition is None
+
+        self.run(until=done)
+        if self.state == "fault" or self.model is None:
+            raise CommissioningError(self.status.alarm or "commissioning did not finish")
+        return self.model
+
+    def _commission(self) -> None:
+        """Drive the commissioning plan: the next step once one is done; the model (or the fault) at the end."""
+        plan = self.commissioning
+        if plan is None or self.transition is not None or not plan.advance():
+            return
+        if not plan.finished:
+            self._ramp_to(Transition(plan.step, "commissioning", "commission"))
+            return
+        self.commissioning = None
+        try:
+            model = plan.result()
+        except CommissioningError as exc:
+            self._fault(f"commissioning refused: {exc}")
+            return
+        if self.store is not None:
+            model.save(self.store.model_path(self.drive_key))
+        self.use_model(model)
+        self._ramp_to(Transition(None, "idle", None))
+
     def _cmd_stop(self, params: dict) -> dict:
+        if self.commissioning is not None:
+            self.commissioning.abort("stopped by the operator")
+            self.commissioning = None
         self._try_save()
         self._ramp_to(Transition(None, "stopped", None))
         return {}
@@ -358,7 +440,9 @@ class Service:
     def _cmd_status(self, params: dict) -> dict:
         comp = self.loop.compensator
         return {"method": self.status.method, "revolution": self.status.revolution, "alarm": self.status.alarm,
-                "internals": comp.internals() if comp is not None else {}, "link": self._link_stats()}
+                "internals": comp.internals() if comp is not None else {}, "link": self._link_stats(),
+                "commissioning": self.commissioning.progress() if self.commissioning is not None else None,
+                "model": self.model.summary() if self.model is not None else None}
 
     def _cmd_save(self, params: dict) -> dict:
         if self.store is None:
@@ -370,7 +454,7 @@ class Service:
             raise CommandError("load", "a service started with --state-dir", "no state directory configured")
         method, state = self.store.load(self.drive_key, self.info, self.status.method)
         comp = registry.build(method, self.info, self.loop.lookahead, self.status.params
-                              if method == self.status.method else {})
+                              if method == self.status.method else {}, self.model)
         comp.restore(state)
         self._ramp_to(Transition(comp, self._running_state(comp), method))
         return {"method": method}
@@ -481,6 +565,12 @@ class Service:
         spent = time.perf_counter() - t0  # statistics + publishing of one revolution
         self.telemetry_s += spent
         self.telemetry_max_s = max(self.telemetry_max_s, spent)
+        if self.commissioning is not None and self.state == "commissioning":
+            why = self.commissioning.revolution(pes)
+            if why is not None:
+                self.commissioning.abort(why)
+                self.commissioning = None
+                self._fault(f"commissioning stopped: {why}")
         self._guard(one / 100.0, comp)
         self._autosave(comp)
 
@@ -621,6 +711,7 @@ class Service:
             self.recorder.pes(k, pes)
         for rev, row in self.acc.feed(k, pes):
             self._revolution(rev, row)
+        self._commission()
         if self.commands is not None:
             for pending in self.commands.pending():
                 pending.reply(self.request(pending.command.verb, pending.command.params))

@@ -1,0 +1,151 @@
+"""Auto-design of each method from a commissioned drive model: one function per method.
+
+Each returns the constructor arguments of its compensator (operator parameters override them in
+:func:`hil.algorithms.registry.build`). Used alike by ``hil run`` and by the benches; every figure
+comes from the model file (what the drive measured), none from a preset. Our choices:
+
+- ILC (Graham & de Callafon 2006): the learning filter from the measured ``S`` with its uncertainty
+  (eqs. 15, 17-18, robust check 22/24); learning stops once the averaged PES's RRO is within twice
+  the noise an ``M``-revolution average keeps of the commissioned floor, ``2 floor / sqrt(M)``.
+- MFX-LMS (Shahsavari et al. 2014): the harmonics whose RRO stands above the baseline's noise
+  (:func:`.spectrum.rro_harmonics`); ``R`` at the harmonics measured (Remark 2, eqs. 7-9); the
+  step-size law's ``V^d = (0.95 floor / 3)^2`` and ``rho = mu_ub / (2 V^d)`` (so ``mu = mu_ub`` above
+  ``3 V^d``), ``V^h`` over 8 revolutions; step weights ``min(1, 0.3 / u_h)`` from the measured
+  uncertainty ``u_h`` of ``R`` and its sensitivity to a 2 % shift of the frequency axis (a resonance
+  moving between drives or with temperature); the harmonics at full weight start at once, the
+  others after the paper's initialisation period (eq. 18).
+- ARC (Pérez-Arancibia et al.): the internal model from the rotation period and the detected lines
+  (or the operator's frequencies), ``K_o`` from the fitted ``R``, ``Q`` by inverse QR-RLS; the
+  margins of the loop are checked on the fitted model and on its uncertainty corners before it
+  engages, and a design below the floor is refused with the margins.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from hil.core import DriveInfo, ParameterError
+from hil.model.drive_model import DriveModelFile
+
+from .repetitive import loop_margins, margin_grid
+from .spectrum import Baseline, periods_from_hz, periods_from_lines, rro_harmonics
+
+#: paper's margin floor (Pérez-Arancibia et al.): minimum gain margin [dB] and phase margin [deg]
+MARGIN_FLOOR = (1.48, 29.5)
+#: V^d at this fraction of the commissioned floor's power (MFX-LMS)
+DESIRED = 0.95
+#: relative model error above which an MFX-LMS harmonic adapts at a reduced step
+TRUSTED_ERROR = 0.3
+#: the paper's initialisation period before the less trusted harmonics start (Fig. 8) [revolutions]
+INITIALISATION = 7
+#: the shift of the frequency axis the step weights are made robust to [%]
+RESONANCE_SHIFT_PCT = 2.0
+
+
+def design_ilc(model: DriveModelFile, info: DriveInfo, lookahead: int, revolutions: int = 8) -> dict[str, Any]:
+    """``IlcCompensator`` arguments from the measured ``S`` and the floor."""
+    return {"response": model.s_measured, "revolutions": revolutions,
+            "target_3sigma": 2 * model.floor_3sigma / np.sqrt(revolutions)}
+
+
+def r_uncertainty(model: DriveModelFile, harmonics: np.ndarray) -> np.ndarray:
+    """Relative error to allow for in ``R`` at the harmonics: the measurement's, or a 2 % resonance shift's."""
+    spin = model.info.spin_hz
+    f = np.asarray(harmonics) * spin
+    r = model.process_sensitivity(f)
+    shift = np.max([np.abs(model.process_sensitivity(f * (1 + s * RESONANCE_SHIFT_PCT / 100)) / r - 1)
+                    for s in (-1, 1)], axis=0)
+    meas = model.r_measured
+    u = np.interp(harmonics, meas.harmonics, meas.relative_uncertainty)
+    return np.maximum(u, shift)
+
+
+def baseline_of(model: DriveModelFile) -> Baseline:
+    """The commissioning baseline's RRO lines and their noise, as :func:`.spectrum.baseline_statistics` gave."""
+    n = model.info.sectors
+    scale = np.full(n // 2 + 1, 2.0 / n)
+    scale[0] = 1.0 / n
+    if n % 2 == 0:
+        scale[-1] = 1.0 / n
+    rro3 = 3 * float(np.std(model.rro))
+    return Baseline(model.rro, model.floor_3sigma, model.baseline_pes_3sigma, rro3, rro3,
+                    np.abs(np.fft.rfft(model.rro) * scale), model.rro_line_noise,
+                    int(model.commissioning.get("baseline_revolutions", 2)))
+
+
+def design_mfxlms(model: DriveModelFile, info: DriveInfo, lookahead: int) -> dict[str, Any]:
+    """``MfxLmsCompensator`` arguments from the baseline's RRO, the measured ``R`` and the floor."""
+    harmonics = rro_harmonics(baseline_of(model))
+    if harmonics.size == 0:
+        raise ParameterError("harmonics", "none above the noise", "an RRO line above the baseline's noise: "
+                             "nothing to cancel (commission again with more baseline revolutions?)")
+    weights = np.minimum(1.0, TRUSTED_ERROR / np.maximum(r_uncertainty(model, harmonics), 1e-12))
+    trusted, later = harmonics[weights >= 1], harmonics[weights < 1]
+    groups = [g for g in ({"harmonics": trusted.tolist(), "start_revolution": 0},
+                          {"harmonics": later.tolist(), "start_revolution": INITIALISATION}) if g["harmonics"]]
+    v_d = (DESIRED * model.floor_3sigma / 3) ** 2
+    return {"model": model, "harmonics": harmonics.tolist(), "groups": groups, "step_weights": weights,
+            "v_d": v_d, "band": 2.0, "v_h_revolutions": 8}
+
+
+def design_arc(model: DriveModelFile, info: DriveInfo, lookahead: int,
+               periods_hz: Any = None) -> dict[str, Any]:
+    """``ArcCompensator`` arguments: periods from the model's lines (or ``periods_hz``), Q by inverse QR-RLS."""
+    if periods_hz is None:
+        periods = periods_from_lines(model.lines, info.sectors, info.fs_hz)
+    else:
+        periods = [info.sectors] + [p for p in periods_from_hz(periods_hz, info.fs_hz) if p != info.sectors]
+    return {"plant": model, "periods": periods, "adapt": "qrrls", "n_q": 64}
+
+
+class _Corner:
+    """The model with ``R`` and ``S`` moved to one corner of their uncertainty (for margins)."""
+
+    def __init__(self, model: DriveModelFile, sign_mag: float, sign_phase: float):
+        self.model, self.sm, self.sp = model, sign_mag, sign_phase
+
+    def _perturb(self, values: np.ndarray, freq_hz: np.ndarray, measured) -> np.ndarray:
+        f = np.atleast_1d(freq_hz)
+        beta = np.interp(f, measured.freq_hz, np.maximum(measured.beta_hi, measured.beta_lo))
+        phi = np.interp(f, measured.freq_hz, measured.phi)
+        return values * (1 + self.sm * beta) * np.exp(1j * self.sp * phi)
+
+    def process_sensitivity(self, freq_hz: Any) -> np.ndarray:
+        return self._perturb(self.model.process_sensitivity(freq_hz), freq_hz, self.model.r_measured)
+
+    def sensitivity(self, freq_hz: Any) -> np.ndarray:
+        return self._perturb(self.model.sensitivity(freq_hz), freq_hz, self.model.s_measured)
+
+    def plant_response(self, freq_hz: Any) -> np.ndarray:
+        return self.process_sensitivity(freq_hz) / self.sensitivity(freq_hz)
+
+    def controller_response(self, freq_hz: Any) -> np.ndarray:
+        return (1 - self.sensitivity(freq_hz)) / self.process_sensitivity(freq_hz)
+
+
+def arc_margins(design, model: DriveModelFile, q_response: np.ndarray | None = None) -> dict[str, float]:
+    """Gain [dB] and phase [deg] margins at the plant input on the fitted model and its uncertainty corners.
+
+    ``q_response``: ``Q`` on :func:`~.repetitive.margin_grid` of the design (None: ``Q = 0``).
+    Returns the nominal margins and the worst over the corners (magnitudes of the gain margins).
+    """
+    grid = margin_grid(design)
+    nominal = loop_margins(design, model, grid, q_response)
+    corners = [loop_margins(design, _Corner(model, a, b), grid, q_response) for a in (-1, 1) for b in (-1, 1)]
+    return {"gain_margin_db": abs(nominal.gain_db), "phase_margin_deg": abs(nominal.phase_deg),
+            "worst_gain_margin_db": min(abs(m.gain_db) for m in [nominal, *corners]),
+            "worst_phase_margin_deg": min(abs(m.phase_deg) for m in [nominal, *corners])}
+
+
+def check_margins(margins: dict[str, float], floor: tuple[float, float] = MARGIN_FLOOR) -> None:
+    """Refuse a design whose worst-case margins are below ``floor``, with the margins in the message."""
+    gm, pm = margins["worst_gain_margin_db"], margins["worst_phase_margin_deg"]
+    if gm <= floor[0] or pm <= floor[1]:
+        raise ParameterError("margins", {k: round(v, 2) for k, v in margins.items()},
+                             f"gain margin > {floor[0]} dB and phase margin > {floor[1]} deg on the fitted model "
+                             "and its uncertainty (the design is refused)")
+
+
+DESIGNS = {"ilc": design_ilc, "mfxlms": design_mfxlms, "arc": design_arc}
