@@ -2,6 +2,7 @@
 
     hil demo [--seconds 30] [--lockstep] [--drives 4] [--json]   drive + router + service with ILC
     hil run --link socketcand://127.0.0.1:PORT --method ilc       the service
+    hil commission --link URL --out d0.model.npz                   measure the drive, write its model
     hil bench link|ilc|mfxlms|arc|telemetry|faults --json                             benchmarks (figures on stdout)
     hil busload                                                    bus-load budget per preset
     hil ctl|monitor|router ...                                     operator commands, dashboard, zenoh router
@@ -92,7 +93,7 @@ def _report(args: argparse.Namespace) -> int:
 def _parser() -> argparse.ArgumentParser:
     from hil.bench.demo import add_demo_args, demo_main
     from hil.commands.client import add_ctl_args, ctl_main
-    from hil.runtime.app import add_run_args, run_main
+    from hil.runtime.app import add_commission_args, add_run_args, commission_main, run_main
     from hil.telemetry.monitor import add_monitor_args, monitor_main
     from hil.telemetry.router import add_router_args, router_main
 
@@ -101,6 +102,8 @@ def _parser() -> argparse.ArgumentParser:
     add_demo_args(sub.add_parser("demo", help="drive + router + service with ILC, one command")).set_defaults(
         func=demo_main)
     add_run_args(sub.add_parser("run", help="the compensator service")).set_defaults(func=run_main)
+    add_commission_args(sub.add_parser("commission", help="measure the drive and write its model file")).set_defaults(
+        func=commission_main)
     add_ctl_args(sub.add_parser("ctl", help="send an operator command to drives")).set_defaults(func=ctl_main)
     add_monitor_args(sub.add_parser("monitor", help="live dashboard of every drive seen")).set_defaults(
         func=monitor_main)

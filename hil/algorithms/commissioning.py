@@ -269,7 +269,9 @@ class Commissioning:
     def _too_small(self, step: SensitivityMeasurement, measured: FrequencyResponse) -> bool:
         """The probe's PES answer is too weak to size the excitation from (or too uncertain)."""
         sigma = float(np.std(excitation_response(measured, step.excitation)))
-        return sigma < 0.1 * self._target_sigma()
+        lines = np.abs(measured.values) * np.abs(np.fft.rfft(step.excitation, axis=1)[:, measured.harmonics]).min(0)
+        strong = lines >= np.quantile(lines, 0.75)  # the lines that carry the answer must stand above the noise
+        return sigma < 0.1 * self._target_sigma() or float(np.median(measured.relative_uncertainty[strong])) > 0.5
 
     def _sized(self, channel: Channel, estimate: FrequencyResponse, harmonics: np.ndarray, period: int,
                line_error: float) -> SensitivityMeasurement:

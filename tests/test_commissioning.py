@@ -1,0 +1,160 @@
+"""Commissioning, the drive model file and designing from it (issue: commission any drive from measurement)."""
+
+import json
+from dataclasses import replace
+
+import control
+import numpy as np
+import pytest
+
+from firmware_sim.drive import drive_info
+from firmware_sim.model import DriveModel
+from firmware_sim.preset import load_preset
+from hil.algorithms import registry
+from hil.algorithms.commissioning import Budget, Commissioning
+from hil.algorithms.mfxlms import HarmonicGroup, MfxLmsCompensator
+from hil.core import Channel, ParameterError
+from hil.model.drive_model import DriveModelFile, ModelFileError
+from hil.model.rational import zpk_of_state_space
+from hil.model.response import FrequencyResponse, all_harmonics
+
+
+def _model(preset: str = "graham2006", name: str = "unknown-drive") -> DriveModelFile:
+    """A model file from the emulator's exact loop (an independent computation of what commissioning measures),
+    for a drive whose name matches no preset."""
+    p = load_preset(preset)
+    m = DriveModel.from_preset(p)
+    info = replace(drive_info(p), preset=name)
+    n, fs = p.sectors, p.fs_hz
+    h = all_harmonics(n)
+    f = h * fs / n
+    u = np.full(h.size, 0.02)
+    s_meas = FrequencyResponse(h, m.sensitivity(f), n, fs, Channel.REF, u, u, u, 64)
+    r_meas = FrequencyResponse(h, m.process_sensitivity(f), n, fs, Channel.DAC, u, u, u, 64)
+    rng = np.random.default_rng(0)
+    rro = 0.05 * np.cos(2 * np.pi * np.arange(n) / n) + 0.01 * np.sin(2 * np.pi * 5 * np.arange(n) / n)
+    return DriveModelFile(
+        info=info, rro=rro, baseline_pes_3sigma=0.11, floor_3sigma=0.056,
+        rro_line_noise=np.full(n // 2 + 1, 1e-4) + 1e-6 * rng.random(n // 2 + 1), s_measured=s_meas,
+        r_measured=r_meas, s_grid=None, r_grid=None,
+        s_model=zpk_of_state_space(control.feedback(control.ss([[0.0]], [[0.0]], [[0.0]], [[1.0]], 1 / fs),
+                                                    m.plant * m.controller)),
+        r_model=zpk_of_state_space(control.feedback(m.plant, m.controller)),
+        commissioning={"baseline_revolutions": 256, "seconds": 12.5})
+
+
+def test_model_file_round_trip_readable_with_numpy_alone(tmp_path):
+    model = _model()
+    path = model.save(tmp_path / "d0.model.npz")
+    with np.load(path, allow_pickle=False) as f:  # numpy alone
+        meta = json.loads(str(f["meta"]))
+        np.testing.assert_array_equal(f["rro"], model.rro)
+        np.testing.assert_allclose(f["r_re"] + 1j * f["r_im"], model.r_measured.values)
+    assert meta["version"] == 1 and meta["info"]["preset"] == "unknown-drive"
+    back = DriveModelFile.load(path, model.info)
+    f = np.array([100.0, 1000.0, 3000.0])
+    np.testing.assert_allclose(back.process_sensitivity(f), model.process_sensitivity(f), rtol=1e-12)
+    np.testing.assert_allclose(back.sensitivity(f), model.sensitivity(f), rtol=1e-12)
+    # the fitted paths agree with the exact loop they came from (python-control's own frequency response)
+    exact = DriveModel.from_preset(load_preset("graham2006"))
+    np.testing.assert_allclose(back.process_sensitivity(f), exact.process_sensitivity(f), rtol=1e-6)
+    assert [tmp for tmp in tmp_path.iterdir() if tmp.suffix == ".tmp"] == []  # atomic: no temporary left
+
+
+def test_model_file_refuses_another_drive_and_corrupt_files(tmp_path):
+    model = _model()
+    path = model.save(tmp_path / "d0.model.npz")
+    other = replace(model.info, sectors=model.info.sectors + 2)
+    with pytest.raises(ModelFileError, match="sectors"):
+        DriveModelFile.load(path, other)
+    truncated = tmp_path / "cut.npz"
+    truncated.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(ModelFileError, match="cut.npz"):
+        DriveModelFile.load(truncated)
+    garbage = tmp_path / "junk.npz"
+    garbage.write_bytes(b"not a model at all")
+    with pytest.raises(ModelFileError, match="junk.npz"):
+        DriveModelFile.load(garbage)
+    with pytest.raises(ModelFileError, match="no such"):
+        DriveModelFile.load(tmp_path / "missing.npz")
+
+
+@pytest.mark.parametrize("method", ["mfxlms", "arc"])
+def test_methods_run_on_a_drive_matching_no_preset(method):
+    """Designed from the model file alone: the drive's name (unknown-drive) is never looked up."""
+    model = _model()
+    info = model.info
+    lookahead = 5 if method == "arc" else info.sectors
+    with pytest.raises(ParameterError, match="commission"):
+        registry.build(method, info, lookahead, {}, None)
+    comp = registry.build(method, info, lookahead, {}, model)
+    first = comp.prime(0)
+    out = comp.process(0, np.zeros(40))
+    assert first.values.size == lookahead and out.values.size == 40 and np.all(np.isfinite(out.values))
+    if method == "mfxlms":
+        # the harmonics the baseline's RRO shows (1 and 5, the synthetic table), V^d from the floor
+        assert comp.harmonics.tolist() == [1, 5]
+        assert comp.v_d == pytest.approx((0.95 * 0.056 / 3) ** 2)
+    else:
+        m = comp.internals()
+        assert m["worst_phase_margin_deg"] > 29.5 and m["worst_gain_margin_db"] > 1.48
+
+
+def test_arc_design_below_its_margin_floor_is_refused_with_the_margins():
+    model = _model()
+    with pytest.raises(ParameterError, match="margins") as err:
+        registry.build("arc", model.info, 5, {"margin_floor": [1.48, 89.0]}, model)
+    assert "phase_margin_deg" in str(err.value)
+
+
+def test_mfxlms_identification_applied_when_it_stops_at_the_initialisation_period():
+    """id_revolutions == id_init_revolutions (allowed): the identified model is applied, waiting groups start."""
+    p = load_preset("graham2006")
+    m = DriveModel.from_preset(p)
+    info = drive_info(p)
+    comp = MfxLmsCompensator(info, info.sectors, m, harmonics="1-10", identification=True, id_init_revolutions=3,
+                             id_revolutions=3, id_probe=1e-3, groups=[HarmonicGroup("1-10", 0, True)])
+    comp.prime(0)
+    n = info.sectors
+    rng = np.random.default_rng(1)
+    for r in range(4):
+        comp.process(r * n, 1e-3 * rng.standard_normal(n))
+    assert comp.internals()["active_harmonics"] == 10
+    assert not comp.identifying
+
+
+def _run_plan(plan: Commissioning, respond, revolutions: int) -> None:
+    """Feed a plan revolution by revolution from ``respond(injection) -> pes`` (an offline drive)."""
+    n = plan.info.sectors
+    for r in range(revolutions):
+        if plan.finished:
+            return
+        inj = plan.step.process(r * n, respond(r))
+        assert np.all(np.abs(inj.values) <= plan.info.full_scale(plan.step.channel))
+        why = plan.revolution(respond(r))
+        if why:
+            plan.abort(why)
+        plan.advance()
+
+
+def test_commissioning_refuses_a_drive_whose_pes_is_pure_noise():
+    info = replace(drive_info(load_preset("graham2006")), preset="deaf")
+    plan = Commissioning(info, info.sectors, Budget(baseline_revolutions=32, seconds=60))
+    rng = np.random.default_rng(3)
+    _run_plan(plan, lambda r: 0.02 * rng.standard_normal(info.sectors), 4000)
+    assert plan.finished and "did not respond" in plan.error
+
+
+@pytest.mark.parametrize("kwargs, field", [({"pes_3sigma_ratio": 1.0}, "pes_3sigma_ratio"),
+                                           ({"pes_abs_max_track": 0.0}, "pes_abs_max_track"),
+                                           ({"seconds": -1}, "seconds"),
+                                           ({"baseline_revolutions": 4}, "baseline_revolutions")])
+def test_budget_bad_values_name_the_field(kwargs, field):
+    with pytest.raises(ParameterError, match=field):
+        Budget(**kwargs)
+
+
+def test_excitation_amplitude_beyond_the_injection_limit_is_refused():
+    info = drive_info(load_preset("graham2006"))
+    with pytest.raises(ParameterError, match="amplitude"):
+        Commissioning(info, info.sectors, amplitude=1.5)
