@@ -255,8 +255,8 @@ class Commissioning:
         amp = min(full, amp * (PROBE_GROWTH if measured is None else self._growth(channel, measured, amp)))
         self._probe[channel] = (amp, tries + 1)
         self._start(f"probe_{channel.name.lower()}", SensitivityMeasurement(
-            self.info, self.lookahead, channel, amplitude=amp, revolutions=2, excitations=2, settle=1,
-            seed=tries))
+            self.info, self.lookahead, channel, amplitude=amp, revolutions=2 ** min(tries + 1, 5), excitations=2,
+            settle=1, seed=tries))  # a weak answer is averaged longer each time, as well as excited harder
 
     def _target_sigma(self) -> float:
         ratio = 1 + 0.3 * (self.budget.pes_3sigma_ratio - 1)
@@ -279,7 +279,11 @@ class Commissioning:
         f = harmonics * self.info.fs_hz / period
         mag = np.interp(f, estimate.freq_hz, np.abs(estimate.values))
         unc = np.interp(f, estimate.freq_hz, estimate.relative_uncertainty)
-        lines = (1 + unc) / np.maximum(mag, 1e-12 * mag.max())  # equal PES lines (shaped_lines, interpolated)
+        # sized on the upper bound of |H| (where the estimate is unsure, the drive may answer more than it says)
+        upper = FrequencyResponse(estimate.harmonics, estimate.values * (1 + estimate.relative_uncertainty),
+                                  estimate.sectors, estimate.fs_hz, estimate.channel)
+        estimate = upper
+        lines = 1 / np.maximum(mag * (1 + unc), 1e-12 * mag.max())  # equal PES lines at that bound
         full = self.amplitude * self.info.full_scale(channel)
         probe = SensitivityMeasurement(self.info, self.lookahead, channel, harmonics, amplitude=full,
                                        revolutions=2, settle=1, lines=lines, period=period)
