@@ -10,7 +10,8 @@ import pytest
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import PresetError, known_presets, load_preset, parse_preset
 
-SHIPPED = ["conventional2014", "graham2006", "nss-benchmark", "perez2008", "shahsavari2014"]
+SHIPPED = ["conventional2014", "graham2006", "nss-benchmark", "perez2008", "shahsavari2014", "untuned-a",
+           "untuned-b", "untuned-c"]
 
 
 def test_shipped_presets_are_known():
@@ -22,7 +23,7 @@ def test_every_drive_is_stable_with_margins(name):
     m = DriveModel.from_preset(load_preset(name))
     gm, pm = m.margins()
     assert m.is_stable()
-    assert gm > 4.0 and pm > 20.0  # a drive maker's track-following loop; ours are 6.7-9.2 dB, 30-39 deg
+    assert gm > 4.0 and pm > 20.0  # a drive maker's track-following loop; ours are 6.7-9.5 dB, 30-39 deg
 
 
 def test_graham2006_figures():
@@ -98,11 +99,27 @@ def test_unknown_preset_lists_known_ones():
         load_preset("nosuchdrive")
 
 
-def test_describe_json_cli():
-    out = subprocess.run([sys.executable, "-m", "firmware_sim.cli", "--preset", "graham2006", "--describe",
+@pytest.mark.parametrize("name", ["graham2006", "untuned-a", "untuned-b", "untuned-c"])
+def test_describe_json_cli(name):
+    out = subprocess.run([sys.executable, "-m", "firmware_sim.cli", "--preset", name, "--describe",
                           "--json"], capture_output=True, text=True, check=True).stdout
     d = json.loads(out)
     for key in ("preset", "fs_hz", "sectors", "rpm", "track_pitch_m", "gain_margin_db", "phase_margin_deg",
                 "busload_pct"):
         assert key in d
-    assert d["busload_pct"] <= 60.0
+    assert d["busload_pct"] <= 60.0 and d["stable"]
+
+
+def test_untuned_presets_span():
+    # drives nobody tuned the compensator for: 8-60 kHz, 100-500 sectors, resonances near / above Nyquist,
+    # RRO flat or decaying up to N/2, lines at the output and the input, sensor noise from none to large
+    a, b, c = (load_preset(f"untuned-{x}") for x in "abc")
+    assert (a.fs_hz, a.sectors) == (12000.0, 100) and (b.fs_hz, b.sectors) == (60000.0, 500)
+    assert (c.fs_hz, c.sectors) == (19200.0, 256)
+    for p in (a, b, c):
+        assert 8e3 <= p.fs_hz <= 60e3 and 100 <= p.sectors <= 500
+        assert p.rro.harmonics[1] == p.sectors // 2
+        assert any(m.freq_hz > p.fs_hz / 2 for m in p.modes) and len(p.modes) - 1 <= 16
+    assert len(b.modes) - 1 >= 10 and b.rro.decay == 0.0 and b.sensor_noise_track == 0.0 and not b.periodic
+    assert len(c.periodic) == 2 and c.sensor_noise_track >= 0.02
+    assert {ln.at for ln in a.periodic + c.periodic} == {"output", "input"}
