@@ -6,7 +6,7 @@ lightly damped modes near Nyquist, where polynomial coefficients lose the roots.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import control
@@ -15,6 +15,7 @@ import scipy.linalg
 import scipy.signal
 
 from hil.core import ParameterError
+from hil.model.response import FrequencyResponse
 
 
 @dataclass(frozen=True, eq=False)
@@ -128,3 +129,118 @@ def real_where_real(roots: np.ndarray) -> np.ndarray:
     small = np.abs(roots.imag) < 1e-9 * np.maximum(1.0, np.abs(roots))
     roots[small] = roots[small].real
     return roots
+
+
+def _lstsq_real(m: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Real solution of the complex least squares ``m c ~ rhs``, columns normalised for conditioning."""
+    big = np.vstack([m.real, m.imag])
+    norm = np.linalg.norm(big, axis=0)
+    norm[norm == 0] = 1.0
+    return np.linalg.lstsq(big / norm, np.concatenate([rhs.real, rhs.imag]), rcond=None)[0] / norm
+
+
+def fit_rational(freq_hz: Any, values: Any, fs_hz: float, order: int, delay: int, weights: Any = None,
+                 iterations: int = 30) -> RationalModel:
+    """Fit ``H = z^-delay B(z^-1) / A(z^-1)`` to a measured response by Sanathanan-Koerner iterations.
+
+    ``B = b_0 + ... + b_n z^-n`` and monic ``A`` have degree ``n = order``. Each iteration solves the
+    linear least squares of the relative residual ``w (B / (H z^delay) - A) / A_prev``, which at
+    convergence is ``w (H_fit / H - 1)``. Unstable poles are then reflected into the unit circle
+    (``p -> 1 / conj(p)``) and ``B`` re-fitted with ``A`` fixed.
+
+    Parameters
+    ----------
+    freq_hz : frequencies in ``(0, fs/2]``
+    values : complex ``H`` at ``freq_hz`` (non-zero)
+    fs_hz : sample rate
+    order : degree ``n >= 1`` of ``A`` and ``B``
+    delay : relative degree in samples (1 for ``R = G / (1 + G C)`` of a ZOH plant, 0 for ``S``)
+    weights : per point (e.g. ``1 / uncertainty``), default 1
+    iterations : Sanathanan-Koerner iterations
+
+    Returns
+    -------
+    RationalModel
+        zeros the roots of ``B``, poles those of ``A``, gain ``b_0``; ``fit_error`` the
+        weighted RMS relative error ``|H_fit / H - 1|`` over the points.
+    """
+    # C. K. Sanathanan and J. Koerner, "Transfer function synthesis as a ratio of two complex
+    # polynomials", IEEE Trans. Automatic Control 8(1), 56-58 (1963).
+    f = np.atleast_1d(np.asarray(freq_hz, dtype=float))
+    h = np.atleast_1d(np.asarray(values, dtype=complex))
+    w = np.ones(f.size) if weights is None else np.atleast_1d(np.asarray(weights, dtype=float))
+    if int(order) != order or order < 1:
+        raise ParameterError("order", order, "integer >= 1")
+    if int(delay) != delay or delay < 0:
+        raise ParameterError("delay", delay, "integer >= 0 samples")
+    if f.ndim != 1 or h.shape != f.shape or w.shape != f.shape or 2 * f.size < 2 * order + 1:
+        raise ParameterError("freq_hz", f.size, f"as many points as values and weights, and >= {order + 1}")
+    if not fs_hz > 0 or np.any(f <= 0) or np.any(f > fs_hz / 2):
+        raise ParameterError("freq_hz", (float(f.min()), float(f.max())), f"in (0, fs/2 = {fs_hz / 2}]")
+    if not (np.all(np.isfinite(h)) and np.all(h != 0) and np.all(np.isfinite(w)) and np.all(w >= 0)):
+        raise ParameterError("values", "non-finite or zero", "finite non-zero values, finite weights >= 0")
+    n = int(order)
+    x = np.exp(-2j * np.pi * f / fs_hz)
+    powers = x[:, None] ** np.arange(n + 1)[None, :]  # z^-i, i = 0..n
+    scale = np.max(np.abs(h))
+    g = h / scale / x ** int(delay)  # the rational part B / A, scaled
+    a = np.zeros(n)
+    for _ in range(iterations):
+        rw = w / np.abs(1.0 + powers[:, 1:] @ a)
+        a = _lstsq_real(np.hstack([powers / g[:, None], -powers[:, 1:]]) * rw[:, None], rw.astype(complex))[n + 1:]
+    poles = np.roots(np.concatenate([[1.0], a]))
+    outside = np.abs(poles) >= 1.0
+    poles[outside] = 1.0 / np.conj(poles[outside])
+    poles = real_where_real(poles)
+    den = powers @ np.real(np.poly(poles))
+    b = _lstsq_real(powers * (w / (g * den))[:, None], w.astype(complex))
+    model = RationalModel(real_where_real(np.roots(b)), poles, float(b[0] * scale), int(delay), float(fs_hz))
+    return replace(model, fit_error=_weighted_rms(model.response(f) / h - 1, w))
+
+
+def relative_error(model: RationalModel, response: FrequencyResponse) -> np.ndarray:
+    """``|H_model / H - 1|`` at the points of ``response`` (its ``max`` the worst relative error)."""
+    return np.abs(model.response(response.freq_hz) / response.values - 1)
+
+
+def fit_path(fit: FrequencyResponse, validation: FrequencyResponse, delay: int, max_order: int | None = None,
+             floor: float = 1e-3, tolerance: float = 0.05, slack: float = 1e-3, iterations: int = 30) -> RationalModel:
+    """Fit a measured path with :func:`fit_rational`, its order chosen on points not used in the fit.
+
+    Orders ``1 .. max_order`` are fitted on ``fit``; the chosen one is the lowest whose validation
+    error (weighted RMS relative error on ``validation``) is within ``max(tolerance * best, slack)``
+    of the best. Points are weighted by ``1 / max(relative_uncertainty, floor)``.
+
+    Parameters
+    ----------
+    fit, validation : responses of the same path at the same sample rate (e.g. a broadband grid
+        and the rotation harmonics)
+    delay : relative degree (1 for ``R``, 0 for ``S``)
+    max_order : default ``min(24, points // 3)`` of ``fit``
+    floor : smallest relative uncertainty counted (exact responses have none)
+    tolerance, slack : relative and absolute margins on the best validation error
+    iterations : Sanathanan-Koerner iterations per order
+
+    Returns
+    -------
+    RationalModel
+        with ``fit_error`` and ``validation_error`` set; a caller refuses it if ``validation_error``
+        is large (a response that no low-order model explains).
+    """
+    if fit.fs_hz != validation.fs_hz:
+        raise ParameterError("validation.fs_hz", validation.fs_hz, f"the fit's sample rate {fit.fs_hz}")
+    max_order = min(24, fit.harmonics.size // 3) if max_order is None else max_order
+    if int(max_order) != max_order or max_order < 1:
+        raise ParameterError("max_order", max_order, "integer >= 1 (and points >= 3)")
+    weight = 1.0 / np.maximum(fit.relative_uncertainty, floor)
+    v_weight = 1.0 / np.maximum(validation.relative_uncertainty, floor)
+    models = [fit_rational(fit.freq_hz, fit.values, fit.fs_hz, n, delay, weight, iterations)
+              for n in range(1, int(max_order) + 1)]
+    errors = np.array([_weighted_rms(relative_error(m, validation), v_weight) for m in models])
+    best = float(np.min(errors))
+    chosen = int(np.flatnonzero(errors <= best + max(tolerance * best, slack))[0])
+    return replace(models[chosen], validation_error=float(errors[chosen]))
+
+
+def _weighted_rms(err: np.ndarray, w: np.ndarray) -> float:
+    return float(np.sqrt(np.sum((w * np.abs(err)) ** 2) / np.sum(w ** 2)))
