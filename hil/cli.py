@@ -169,7 +169,11 @@ def _parser() -> argparse.ArgumentParser:
     bf.add_argument("--soak", type=float, default=None, metavar="MINUTES", help="also a bounded soak run")
     bf.add_argument("--fuzz", type=int, default=2000, help="examples per fuzzed input (100000 for the full count)")
     bf.set_defaults(func=_bench_faults)
-    for b in (bl, bi, ba, bm, bt, bf):
+    from hil.bench.commission import add_commission_args, commission_main
+
+    bc = add_commission_args(bsub.add_parser("commission", help="commission a drive, score the model against truth"))
+    bc.set_defaults(func=commission_main)
+    for b in (bl, bi, ba, bm, bt, bf, bc):
         b.add_argument("--json", action="store_true", help="print one JSON object")
     return ap
 
