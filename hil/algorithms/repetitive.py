@@ -49,10 +49,10 @@ from dataclasses import dataclass, field
 
 import control
 import numpy as np
-import scipy.linalg
 import scipy.signal
 
 from hil.core import ParameterError
+from hil.model.rational import fit_rational, zpk_of_state_space
 
 #: default zero-phase low-pass q0 of eq. (33)
 Q0_TAPS = (0.2, 0.6, 0.2)
@@ -119,84 +119,27 @@ def _zpk_sos(zeros: np.ndarray, poles: np.ndarray, gain: float) -> np.ndarray:
 
 
 def plant_from_model(model, lookahead: int) -> Plant:
-    """``G_hat = -R z^-L`` with ``R = G/(1 + G C)`` of a :class:`firmware_sim.model.DriveModel`.
-
-    Poles are the eigenvalues of the closed loop, zeros its finite transmission
-    zeros (generalised eigenvalues), the gain the first non-zero Markov parameter.
-    """
+    """``G_hat = -R z^-L`` with ``R = G/(1 + G C)`` of a :class:`firmware_sim.model.DriveModel`
+    (pole-zero form by :func:`hil.model.rational.zpk_of_state_space`)."""
     if int(lookahead) != lookahead or lookahead < 0:
         raise ParameterError("lookahead", lookahead, "integer >= 0 samples")
-    r = control.feedback(model.plant, model.controller)
-    a, b = np.asarray(r.A, dtype=float), np.asarray(r.B, dtype=float)
-    c, d = np.asarray(r.C, dtype=float), float(np.asarray(r.D).ravel()[0])
-    n = a.shape[0]
-    markov, x = [d], b
-    for _ in range(n + 1):
-        markov.append(float((c @ x)[0, 0]))
-        x = a @ x
-    markov = np.array(markov)
-    rel = int(np.flatnonzero(np.abs(markov) > 1e-9 * np.max(np.abs(markov)))[0])
-    big = np.block([[a, b], [c, np.atleast_2d(d)]])
-    eye = np.zeros_like(big)
-    eye[:n, :n] = np.eye(n)
-    alpha, beta = scipy.linalg.eig(big, eye, right=False, homogeneous_eigvals=True)
-    finite = np.abs(beta) > 1e-300
-    zeros = alpha[finite] / beta[finite]
-    zeros = zeros[np.argsort(np.abs(zeros))][: n - rel]  # drop numerically "finite" infinite zeros
-    zeros = _conjugate_clean(zeros)
-    return Plant(zeros, np.linalg.eigvals(a), -markov[rel], int(lookahead) + rel, int(lookahead),
-                 float(model.fs_hz))
-
-
-def _conjugate_clean(roots: np.ndarray) -> np.ndarray:
-    """Make nearly real roots real (numerical noise) so the polynomials are real."""
-    roots = np.asarray(roots, dtype=complex).copy()
-    small = np.abs(roots.imag) < 1e-9 * np.maximum(1.0, np.abs(roots))
-    roots[small] = roots[small].real
-    return roots
+    r = zpk_of_state_space(control.feedback(model.plant, model.controller))
+    return Plant(r.zeros, r.poles, -r.gain, int(lookahead) + r.delay, int(lookahead), float(model.fs_hz))
 
 
 def plant_from_frequency_response(freq_hz: np.ndarray, values: np.ndarray, fs: float, order: int,
                                   lookahead: int, iterations: int = 30) -> Plant:
     """Fit ``G_hat = -R z^-L`` to a measured ``R(e^jw)`` at ``freq_hz``.
 
-    The fit: ``R = B(z^-1)/A(z^-1)`` with ``B = b_1 z^-1 + ... + b_n z^-n`` (strictly
-    proper) and monic ``A`` of degree ``n = order``, by Sanathanan-Koerner
-    iterations (linear least squares of ``B - R A`` weighted by ``1/|A_prev|``).
-    Unstable poles are reflected into the unit circle (``p -> 1/conj(p)``, keeping
-    ``|A|`` up to a constant) and the numerator is then re-fitted by linear least
-    squares of ``B/A - R`` with the denominator fixed.
+    ``R = z^-1 B(z^-1)/A(z^-1)`` (relative degree 1, ``A`` and ``B`` of degree ``order``) by
+    :func:`hil.model.rational.fit_rational` (Sanathanan-Koerner iterations, unstable poles reflected),
+    weighted by ``|R|``: the absolute error, which from the harmonics alone (none below ``fs/N``)
+    places the zero of ``R`` at ``z = 1`` (the drive's integrator) better than the relative error.
     """
-    f = np.asarray(freq_hz, dtype=float).ravel()
-    h = np.asarray(values, dtype=complex).ravel()
-    if int(order) != order or order < 1:
-        raise ParameterError("order", order, "integer >= 1")
-    if f.size != h.size or 2 * f.size < 2 * order + 1:
-        raise ParameterError("freq_hz", f.size, f"as many points as values and >= {order + 1}")
-    if not fs > 0 or np.any(f <= 0) or np.any(f > fs / 2):
-        raise ParameterError("freq_hz", (float(f.min()), float(f.max())), f"in (0, fs/2 = {fs / 2}]")
-    n = int(order)
-    x = np.exp(-2j * np.pi * f / fs)[:, None] ** np.arange(1, n + 1)[None, :]  # z^-i, i = 1..n
-    scale = np.max(np.abs(h))
-    hs = h / scale
-    weight = np.ones(f.size)
-    a = np.zeros(n)
-    for _ in range(iterations):
-        m = np.hstack([x, -hs[:, None] * x]) * weight[:, None]
-        sol = np.linalg.lstsq(np.vstack([m.real, m.imag]),
-                              np.concatenate([(hs * weight).real, (hs * weight).imag]), rcond=None)[0]
-        a = sol[n:]
-        weight = 1.0 / np.abs(1.0 + x @ a)
-    poles = np.roots(np.concatenate([[1.0], a]))
-    outside = np.abs(poles) >= 1.0
-    poles[outside] = 1.0 / np.conj(poles[outside])
-    poles = _conjugate_clean(poles)
-    den = 1.0 + x @ np.real(np.poly(poles))[1:]
-    m = x / den[:, None]
-    b = np.linalg.lstsq(np.vstack([m.real, m.imag]), np.concatenate([hs.real, hs.imag]), rcond=None)[0]
-    b *= scale
-    zeros = _conjugate_clean(np.roots(b)) if n > 1 else np.zeros(0)
-    return Plant(zeros, poles, -float(b[0]), int(lookahead) + 1, int(lookahead), float(fs))
+    if int(lookahead) != lookahead or lookahead < 0:
+        raise ParameterError("lookahead", lookahead, "integer >= 0 samples")
+    r = fit_rational(freq_hz, values, fs, order, 1, np.abs(np.asarray(values)), iterations)
+    return Plant(r.zeros, r.poles, -r.gain, int(lookahead) + r.delay, int(lookahead), r.fs_hz)
 
 
 # --------------------------------------------------------------------------- q filter

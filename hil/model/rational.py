@@ -131,12 +131,16 @@ def real_where_real(roots: np.ndarray) -> np.ndarray:
     return roots
 
 
+_SETTLED = 1e-6  # relative change of the weights 1 / |A_prev| at which the Sanathanan-Koerner iterations stop
+
+
 def _lstsq_real(m: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     """Real solution of the complex least squares ``m c ~ rhs``, columns normalised for conditioning."""
     big = np.vstack([m.real, m.imag])
     norm = np.linalg.norm(big, axis=0)
     norm[norm == 0] = 1.0
-    return np.linalg.lstsq(big / norm, np.concatenate([rhs.real, rhs.imag]), rcond=None)[0] / norm
+    return scipy.linalg.lstsq(big / norm, np.concatenate([rhs.real, rhs.imag]), lapack_driver="gelsy",
+                              check_finite=False)[0] / norm
 
 
 def fit_rational(freq_hz: Any, values: Any, fs_hz: float, order: int, delay: int, weights: Any = None,
@@ -145,8 +149,12 @@ def fit_rational(freq_hz: Any, values: Any, fs_hz: float, order: int, delay: int
 
     ``B = b_0 + ... + b_n z^-n`` and monic ``A`` have degree ``n = order``. Each iteration solves the
     linear least squares of the relative residual ``w (B / (H z^delay) - A) / A_prev``, which at
-    convergence is ``w (H_fit / H - 1)``. Unstable poles are then reflected into the unit circle
-    (``p -> 1 / conj(p)``) and ``B`` re-fitted with ``A`` fixed.
+    convergence is ``w (H_fit / H - 1)`` (``w = |H|`` gives the absolute error ``B - H z^delay A``).
+    Unstable poles are then reflected into the unit circle (``p -> 1 / conj(p)``) and ``B`` re-fitted
+    with ``A`` fixed. On a grid spread over ``(0, fs/2)`` the powers ``z^-i`` are nearly orthogonal
+    (a DFT), so the polynomial basis holds: the closed-loop ``R`` and ``S`` of the shipped presets
+    (orders 12 to 38, poles up to ``|p| = 0.994``, zeros at ``z = 1``) are recovered at their own
+    order from 117 to 750 points to ``3e-8`` or better, and to ``1e-4`` still at order 48 (measured).
 
     Parameters
     ----------
@@ -177,23 +185,27 @@ def fit_rational(freq_hz: Any, values: Any, fs_hz: float, order: int, delay: int
         raise ParameterError("freq_hz", f.size, f"as many points as values and weights, and >= {order + 1}")
     if not fs_hz > 0 or np.any(f <= 0) or np.any(f > fs_hz / 2):
         raise ParameterError("freq_hz", (float(f.min()), float(f.max())), f"in (0, fs/2 = {fs_hz / 2}]")
-    if not (np.all(np.isfinite(h)) and np.all(h != 0) and np.all(np.isfinite(w)) and np.all(w >= 0)):
-        raise ParameterError("values", "non-finite or zero", "finite non-zero values, finite weights >= 0")
+    if not (np.all(np.isfinite(h)) and np.all(h != 0)):
+        raise ParameterError("values", "non-finite or zero", "finite, non-zero")
+    if not (np.all(np.isfinite(w)) and np.all(w >= 0) and np.any(w > 0)):
+        raise ParameterError("weights", "non-finite, negative or all zero", "finite, >= 0, not all zero")
     n = int(order)
     x = np.exp(-2j * np.pi * f / fs_hz)
     powers = x[:, None] ** np.arange(n + 1)[None, :]  # z^-i, i = 0..n
     scale = np.max(np.abs(h))
     g = h / scale / x ** int(delay)  # the rational part B / A, scaled
-    a = np.zeros(n)
+    a, rw = np.zeros(n), w
     for _ in range(iterations):
-        rw = w / np.abs(1.0 + powers[:, 1:] @ a)
-        a = _lstsq_real(np.hstack([powers / g[:, None], -powers[:, 1:]]) * rw[:, None], rw.astype(complex))[n + 1:]
+        a = _lstsq_real(np.hstack([powers / g[:, None], -powers[:, 1:]]) * rw[:, None], rw)[n + 1:]
+        rw, previous = w / np.abs(1.0 + powers[:, 1:] @ a), rw
+        if np.max(np.abs(rw - previous) / np.maximum(rw, 1e-300)) < _SETTLED:
+            break
     poles = np.roots(np.concatenate([[1.0], a]))
     outside = np.abs(poles) >= 1.0
     poles[outside] = 1.0 / np.conj(poles[outside])
     poles = real_where_real(poles)
     den = powers @ np.real(np.poly(poles))
-    b = _lstsq_real(powers * (w / (g * den))[:, None], w.astype(complex))
+    b = _lstsq_real(powers * (w / (g * den))[:, None], w)
     model = RationalModel(real_where_real(np.roots(b)), poles, float(b[0] * scale), int(delay), float(fs_hz))
     return replace(model, fit_error=_weighted_rms(model.response(f) / h - 1, w))
 
@@ -204,21 +216,24 @@ def relative_error(model: RationalModel, response: FrequencyResponse) -> np.ndar
 
 
 def fit_path(fit: FrequencyResponse, validation: FrequencyResponse, delay: int, max_order: int | None = None,
-             floor: float = 1e-3, tolerance: float = 0.05, slack: float = 1e-3, iterations: int = 30) -> RationalModel:
+             floor: float = 1e-3, tolerance: float = 0.05, slack: float = 1e-3,
+             patience: int = 6, iterations: int = 30) -> RationalModel:
     """Fit a measured path with :func:`fit_rational`, its order chosen on points not used in the fit.
 
-    Orders ``1 .. max_order`` are fitted on ``fit``; the chosen one is the lowest whose validation
-    error (weighted RMS relative error on ``validation``) is within ``max(tolerance * best, slack)``
-    of the best. Points are weighted by ``1 / max(relative_uncertainty, floor)``.
+    Orders ``1, 2, ..`` are fitted on ``fit``; the chosen one is the lowest whose validation error
+    (weighted RMS relative error on ``validation``) is within ``max(tolerance * best, slack)`` of the
+    best. The scan stops at ``max_order`` or once ``patience`` orders in a row have not improved on
+    the lower ones by more than that margin. Points are weighted by ``1 / max(relative_uncertainty, floor)``.
 
     Parameters
     ----------
     fit, validation : responses of the same path at the same sample rate (e.g. a broadband grid
         and the rotation harmonics)
     delay : relative degree (1 for ``R``, 0 for ``S``)
-    max_order : default ``min(24, points // 3)`` of ``fit``
+    max_order : default ``min(48, points // 3)`` of ``fit`` (untuned-b needs 30 for 2 %, 37 to be exact)
     floor : smallest relative uncertainty counted (exact responses have none)
     tolerance, slack : relative and absolute margins on the best validation error
+    patience : orders without improvement before the scan stops
     iterations : Sanathanan-Koerner iterations per order
 
     Returns
@@ -227,18 +242,25 @@ def fit_path(fit: FrequencyResponse, validation: FrequencyResponse, delay: int, 
         with ``fit_error`` and ``validation_error`` set; a caller refuses it if ``validation_error``
         is large (a response that no low-order model explains).
     """
-    if fit.fs_hz != validation.fs_hz:
-        raise ParameterError("validation.fs_hz", validation.fs_hz, f"the fit's sample rate {fit.fs_hz}")
-    max_order = min(24, fit.harmonics.size // 3) if max_order is None else max_order
+    if fit.fs_hz != validation.fs_hz or fit.channel is not validation.channel:
+        raise ParameterError("validation", (validation.channel.name, validation.fs_hz),
+                             f"the fit's path and sample rate ({fit.channel.name}, {fit.fs_hz})")
+    max_order = min(48, fit.harmonics.size // 3) if max_order is None else max_order
     if int(max_order) != max_order or max_order < 1:
         raise ParameterError("max_order", max_order, "integer >= 1 (and points >= 3)")
+    if int(patience) != patience or patience < 1:
+        raise ParameterError("patience", patience, "integer >= 1")
     weight = 1.0 / np.maximum(fit.relative_uncertainty, floor)
     v_weight = 1.0 / np.maximum(validation.relative_uncertainty, floor)
-    models = [fit_rational(fit.freq_hz, fit.values, fit.fs_hz, n, delay, weight, iterations)
-              for n in range(1, int(max_order) + 1)]
-    errors = np.array([_weighted_rms(relative_error(m, validation), v_weight) for m in models])
-    best = float(np.min(errors))
-    chosen = int(np.flatnonzero(errors <= best + max(tolerance * best, slack))[0])
+    models, errors = [], []
+    for n in range(1, int(max_order) + 1):
+        models.append(fit_rational(fit.freq_hz, fit.values, fit.fs_hz, n, delay, weight, iterations))
+        errors.append(_weighted_rms(relative_error(models[-1], validation), v_weight))
+        earlier = min(errors[:-patience], default=np.inf)
+        if len(errors) > patience and min(errors[-patience:]) > earlier - max(tolerance * earlier, slack):
+            break
+    best = min(errors)
+    chosen = next(i for i, e in enumerate(errors) if e <= best + max(tolerance * best, slack))
     return replace(models[chosen], validation_error=float(errors[chosen]))
 
 
