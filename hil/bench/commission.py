@@ -79,6 +79,7 @@ def score_paths(model: DriveModelFile, m: DriveModel) -> dict[str, Any]:
     bandwidth = crossover_hz(m)
     out: dict[str, Any] = {"bandwidth_hz": _r(bandwidth, 2)}
     detail: dict[str, Any] = {}
+    by_harmonic: dict[str, Any] = {}
     for key, exact, meas, fitted in (("r", m.process_sensitivity, model.r_measured, model.r_model),
                                      ("s", m.sensitivity, model.s_measured, model.s_model)):
         h = meas.harmonics
@@ -87,8 +88,13 @@ def score_paths(model: DriveModelFile, m: DriveModel) -> dict[str, Any]:
         s_true = np.abs(m.sensitivity(f))
         masks = {"below_bandwidth": f < bandwidth, "all": np.ones(h.size, bool),
                  "where_s_above_0_3": s_true > S_ACCEPT}
+        by_harmonic[f"{key}_harmonics"] = h.tolist()
+        by_harmonic[f"{key}_s_true_abs"] = np.round(s_true, 3).tolist()
+        by_harmonic[f"{key}_stated_uncertainty"] = np.round(meas.relative_uncertainty, 3).tolist()
         for kind, values in (("measured", meas.values), ("model", fitted.response(f))):
             gain, phase = response_errors(values, true)
+            by_harmonic[f"{key}_{kind}_db"] = np.round(gain, 3).tolist()
+            by_harmonic[f"{key}_{kind}_deg"] = np.round(phase, 2).tolist()
             for what, err in (("gain_error_max", gain), ("phase_error_max_deg", phase)):
                 name = f"{key}_{what}"
                 out.setdefault(name, {})[kind] = {}
@@ -107,6 +113,7 @@ def score_paths(model: DriveModelFile, m: DriveModel) -> dict[str, Any]:
         detail[f"{key}_harmonics_where_s_above_0_3"] = int(masks["where_s_above_0_3"].sum())
         detail[f"{key}_harmonics_below_bandwidth"] = int(masks["below_bandwidth"].sum())
     out["paths_detail"] = detail
+    out["by_harmonic"] = by_harmonic  # signed errors per harmonic (dB, deg) and the stated relative uncertainty
     return out
 
 
@@ -164,7 +171,10 @@ def score(model: DriveModelFile, preset: str, seed: int = 1, plant_index: int = 
     out |= {"baseline_pes_3sigma_pct": _r(100 * model.baseline_pes_3sigma),
             "baseline_pes_3sigma_true_pct": _r(100 * base_true),
             "floor_estimate_pct": _r(100 * model.floor_3sigma), "floor_true_pct": _r(100 * floor_true),
-            "floor_ratio": _r(ratio, 5), "floor_revolutions": [first, first + revs]}
+            "floor_ratio": _r(ratio, 5), "floor_revolutions": [first, first + revs],
+            # a preset whose RRO table changes inside the baseline: the change counts as NRRO in the estimate
+            "rro_switch_in_baseline": bool(p.rro_switch is not None
+                                           and first < p.rro_switch_revolution < first + revs)}
     out |= score_lines(model, m, floor_true)
     budget_ratio = float(c.get("budget_pes_3sigma_ratio", float("nan")))
     out |= {"seconds": _r(c.get("seconds", float("nan")), 2),
@@ -259,7 +269,7 @@ def table_row(r: dict[str, Any]) -> dict[str, Any]:
         row[f"{k}_measured_db_all"] = r[f"{k}_gain_error_max"]["measured"]["all"]
         row[f"{k}_measured_deg_all"] = r[f"{k}_phase_error_max_deg"]["measured"]["all"]
         row[f"{k}_fit_validation"] = r["model_fit_error"][k]["validation"]
-    row |= {"floor_ratio": r["floor_ratio"],
+    row |= {"floor_ratio": r["floor_ratio"], "rro_switch_in_baseline": r["rro_switch_in_baseline"],
             "lines": [(ln["period_samples"], ln["relative_to_nrro_3sigma"], ln["detected"])
                       for ln in r["periods_true"]],
             "unexplained": r["periods_unexplained"],
