@@ -30,7 +30,7 @@ from hil.core import DriveInfo, ParameterError
 from hil.model.drive_model import DriveModelFile
 
 from .repetitive import loop_margins, margin_grid
-from .spectrum import Baseline, periods_from_hz, periods_from_lines, rro_harmonics
+from .spectrum import Baseline, line_scale, periods_from_hz, periods_from_lines, rro_harmonics
 
 #: paper's margin floor (Pérez-Arancibia et al.): minimum gain margin [dB] and phase margin [deg]
 MARGIN_FLOOR = (1.48, 29.5)
@@ -64,14 +64,9 @@ def r_uncertainty(model: DriveModelFile, harmonics: np.ndarray) -> np.ndarray:
 
 def baseline_of(model: DriveModelFile) -> Baseline:
     """The commissioning baseline's RRO lines and their noise, as :func:`.spectrum.baseline_statistics` gave."""
-    n = model.info.sectors
-    scale = np.full(n // 2 + 1, 2.0 / n)
-    scale[0] = 1.0 / n
-    if n % 2 == 0:
-        scale[-1] = 1.0 / n
     rro3 = 3 * float(np.std(model.rro))
     return Baseline(model.rro, model.floor_3sigma, model.baseline_pes_3sigma, rro3, rro3,
-                    np.abs(np.fft.rfft(model.rro) * scale), model.rro_line_noise,
+                    np.abs(np.fft.rfft(model.rro) * line_scale(model.info.sectors)), model.rro_line_noise,
                     int(model.commissioning.get("baseline_revolutions", 2)))
 
 

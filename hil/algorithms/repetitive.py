@@ -52,7 +52,7 @@ import numpy as np
 import scipy.signal
 
 from hil.core import ParameterError
-from hil.model.rational import fit_rational, zpk_of_state_space
+from hil.model.rational import fit_rational, sos_state_space, zpk_of_state_space
 
 #: default zero-phase low-pass q0 of eq. (33)
 Q0_TAPS = (0.2, 0.6, 0.2)
@@ -698,22 +698,6 @@ class Ring:
         return vals[self._windows[key]]
 
 
-def _sos_state_space(sos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """Cascade of second-order sections (transposed direct form II each) as one state space."""
-    a = np.zeros((0, 0))
-    b, c, d = np.zeros((0, 1)), np.zeros((1, 0)), 1.0
-    for b0, b1, b2, _, a1, a2 in np.asarray(sos, dtype=float):
-        ai = np.array([[-a1, 1.0], [-a2, 0.0]])
-        bi = np.array([[b1 - a1 * b0], [b2 - a2 * b0]])
-        ci = np.array([[1.0, 0.0]])
-        n = a.shape[0]
-        a = np.block([[a, np.zeros((n, 2))], [bi @ c, ai]])  # series: this section after the others
-        b = np.vstack([b, bi * d])
-        c = np.hstack([b0 * c, ci])
-        d = b0 * d
-    return a, b, c, d
-
-
 class SosFilter:
     """IIR filter in second-order sections, with its state kept between blocks.
 
@@ -723,7 +707,7 @@ class SosFilter:
 
     def __init__(self, sos: np.ndarray):
         self.sos = np.asarray(sos, dtype=float)
-        self._abcd = _sos_state_space(self.sos)
+        self._abcd = sos_state_space(self.sos)
         self.x = np.zeros(self._abcd[0].shape[0])
         self._blocks: dict[int, tuple[np.ndarray, ...]] = {}
 

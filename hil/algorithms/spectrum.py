@@ -112,6 +112,15 @@ def _revs(pes: np.ndarray, sectors: int, min_revolutions: int) -> np.ndarray:
     return x
 
 
+def line_scale(sectors: int) -> np.ndarray:
+    """Factors turning ``rfft`` bins of one revolution into line amplitudes (``a cos(...)`` gives ``a``)."""
+    scale = np.full(sectors // 2 + 1, 2.0 / sectors)
+    scale[0] = 1.0 / sectors
+    if sectors % 2 == 0:
+        scale[-1] = 1.0 / sectors  # the Nyquist line is real: no mirrored half
+    return scale
+
+
 def baseline_statistics(revs: np.ndarray) -> Baseline:
     """RRO/NRRO split and per-harmonic RRO of a baseline record.
 
@@ -132,10 +141,7 @@ def baseline_statistics(revs: np.ndarray) -> Baseline:
     rro = x.mean(axis=0)
     s2_nrro = float(np.mean(x.var(axis=0, ddof=1)))
     s2_rro = float(np.var(rro))
-    scale = np.full(n // 2 + 1, 2.0 / n)
-    scale[0] = 1.0 / n
-    if n % 2 == 0:
-        scale[-1] = 1.0 / n  # the Nyquist line is real: no mirrored half
+    scale = line_scale(n)
     lines = np.fft.rfft(x, axis=1) * scale
     mean = lines.mean(axis=0)
     stderr = np.sqrt(np.sum(np.abs(lines - mean) ** 2, axis=0) / ((m - 1) * m))

@@ -70,15 +70,7 @@ class RationalModel:
 
     def state_space(self) -> control.StateSpace:
         """A discrete state space of ``H`` (sections in series, then the delay chain), well conditioned."""
-        a, b, c, d = np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), 1.0
-        for b0, b1, b2, _, a1, a2 in self.sos():
-            ai = np.array([[-a1, 1.0], [-a2, 0.0]])
-            bi = np.array([[b1 - a1 * b0], [b2 - a2 * b0]])
-            n = a.shape[0]
-            a = np.block([[a, np.zeros((n, 2))], [bi @ c, ai]])
-            b = np.vstack([b, bi * d])
-            c = np.hstack([b0 * c, np.array([[1.0, 0.0]])])
-            d = b0 * d
+        a, b, c, d = sos_state_space(self.sos())
         sys = control.ss(a, b, c, [[d]], 1.0 / self.fs_hz)
         if self.delay:
             sys = control.series(control.ss(control.tf([1.0], [1.0] + [0.0] * self.delay, 1.0 / self.fs_hz)), sys)
@@ -99,6 +91,20 @@ class RationalModel:
                        float(d.get("validation_error", "nan")))
         except (KeyError, TypeError, ValueError) as exc:
             raise ParameterError("model", "mapping", f"a RationalModel.to_dict() mapping ({exc})") from exc
+
+
+def sos_state_space(sos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Cascade of second-order sections (transposed direct form II each) as one state space ``(A, B, C, D)``."""
+    a, b, c, d = np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), 1.0
+    for b0, b1, b2, _, a1, a2 in np.asarray(sos, dtype=float):
+        ai = np.array([[-a1, 1.0], [-a2, 0.0]])
+        bi = np.array([[b1 - a1 * b0], [b2 - a2 * b0]])
+        n = a.shape[0]
+        a = np.block([[a, np.zeros((n, 2))], [bi @ c, ai]])  # series: this section after the others
+        b = np.vstack([b, bi * d])
+        c = np.hstack([b0 * c, np.array([[1.0, 0.0]])])
+        d = b0 * d
+    return a, b, c, d
 
 
 def zpk_of_state_space(system: control.StateSpace) -> RationalModel:
