@@ -150,13 +150,14 @@ def test_multisine_with_shaped_lines():
 
 def test_several_excitations_on_the_wire_grid():
     # 3 multisines (the first Schroeder, the others random phases), each +x / -x: the schedule is
-    # 2 x 3 x (settle + revolutions) revolutions; the lines are equal in every one, the waveforms differ;
+    # 2 x 3 x (settle + revolutions) revolutions and one to fade to zero; the lines are equal in every
+    # one, the waveforms differ;
     # every value is a whole number of REF LSBs (1/2048 track), as the drive applies it; noise off, the
     # linear loop gives S from every excitation alike, to the loop transient of each change after the
     # 2-revolution settle: 0.962^240 = 1e-4 of the step (measured 1.2e-5, at 70 Hz where |S| is small)
     meas = measure(revolutions=1, excitations=3, settle=2)
     assert meas.excitation.shape == (3, N)
-    assert meas.end - meas.start == 2 * 3 * 3 * N
+    assert meas.end - meas.start == (2 * 3 * 3 + 1) * N
     lsb = drive_info().ref_lsb_track
     assert np.array_equal(np.rint(meas.excitation / lsb) * lsb, meas.excitation)
     lines = np.abs(np.fft.fft(meas.excitation, axis=1))[:, 1:60]
@@ -180,7 +181,8 @@ def test_shaped_measurement_equalises_the_pes_lines():
     # PES line |S_k| |X_k| is about equal (to the first pass's error), so 70 Hz (|S| = 0.068) gets
     # 1 / 0.068 = 15 times the line of a harmonic where |S| = 1. Against equal lines with the same
     # peak (REF full scale) and more revolutions (2 x 2 x 6 kept against 2 x 2 x 4 + 2 x 2 x 2):
-    # 70 Hz measured 5x better (equal lines: 1.1-2.2 % off, shaped: 0.1-0.3 %, seeds 0-3)
+    # 70 Hz measured 2.4-11x better (equal lines: 1.1-2.4 % off, shaped: 0.20-0.51 %, seeds 0-5; each pass
+    # now ends with a revolution fading to zero, which shifts the second pass's noise by one revolution)
     full = drive_info().full_scale(Channel.REF)
     for seed in (0, 1):
         shaped = measure(noise=0.008, kind=ShapedMeasurement, amplitude=full, first_revolutions=2, revolutions=4,
@@ -191,7 +193,7 @@ def test_shaped_measurement_equalises_the_pes_lines():
         assert np.max(pes_lines / pes_lines[:, 1:2]) < 1.3 and np.min(pes_lines / pes_lines[:, 1:2]) > 0.77
         err_shaped = np.abs(shaped.result().values / S_EXACT - 1)
         err_equal = np.abs(equal.result().values / S_EXACT - 1)
-        assert err_shaped[0] < 0.3 * err_equal[0]
+        assert err_shaped[0] < 0.5 * err_equal[0]
         assert shaped.result().relative_uncertainty[0] < 0.5 * equal.result().relative_uncertainty[0]
         assert np.max(err_shaped) < 0.1  # the other lines got less: measured 6-8 % at worst
         # both passes' excitation-free revolutions: 2 x 2 pairs of the first, 2 x 4 of the second
@@ -276,7 +278,7 @@ def test_measurement_survives_lost_blocks_and_reports_zero_response():
     meas = SensitivityMeasurement(drive_info(), LOOKAHEAD, revolutions=4)
     # schedule starts at ceil((12345 + 45) / 120) * 120 = 12480; blocks 28 and 31 of 40 samples
     # fall in kept revolutions 0 and 1 of the -x block (revolutions 8 and 9 of the schedule)
-    Loop().run(meas, 2 * 6 * N + 2 * N, rro_profile(), blocks=(40,), drop=(28, 31))
+    Loop().run(meas, 2 * 6 * N + 3 * N, rro_profile(), blocks=(40,), drop=(28, 31))  # and the fade to zero
     assert meas.start == 12480
     fr = meas.result()
     assert fr.revolutions == 2
@@ -300,12 +302,12 @@ def test_measurement_survives_lost_blocks_and_reports_zero_response():
 
     # noise off: the difference of the two blocks is only the start-up transient of the loop
     deaf = Deaf(SensitivityMeasurement(drive_info(), LOOKAHEAD, revolutions=2, harmonics=[1, 2, 3]))
-    Loop().run(deaf, 2 * 4 * N + 2 * N, rro_profile())
+    Loop().run(deaf, 2 * 4 * N + 3 * N, rro_profile())
     with pytest.raises(IdentificationError, match=r"harmonic\(s\) 1 \(70 Hz\), 2 \(140 Hz\)"):
         deaf.inner.result()
     # noise on: every estimate is noise, its 3-sigma spread exceeds its size
     deaf = Deaf(SensitivityMeasurement(drive_info(), LOOKAHEAD, revolutions=4, harmonics=[1, 2, 3]))
-    Loop(noise=0.008).run(deaf, 2 * 6 * N + 2 * N, rro_profile())
+    Loop(noise=0.008).run(deaf, 2 * 6 * N + 3 * N, rro_profile())
     with pytest.raises(IdentificationError, match="indistinguishable from noise"):
         deaf.inner.result()
 

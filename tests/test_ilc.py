@@ -248,17 +248,18 @@ def run_ilc(comp, revolutions, noise=0.0, blocks=(5, 40, 7), d=None, loop=None, 
 
 def test_ilc_compensator_identifies_learns_and_converges():
     # two-pass identification from 12480 (first boundary after 12345 + L): 2 x 2 x (2 + 4) revolutions
-    # of equal lines, one revolution of wait, 2 x 2 x (2 + 2) shaped; sensor noise 0.002 track; blocks
+    # of equal lines and one fading to zero, one revolution of wait, 2 x 2 x (2 + 2) + 1 shaped; sensor
+    # noise 0.002 track; blocks
     # of 5, 40 and 7 samples. Its +x/-x means are e_0: the first update follows at once (iteration 1)
     ilc = IlcCompensator(drive_info(), LOOKAHEAD, revolutions=4, target_3sigma=None, identification_revolutions=2,
                          identification_excitations=2)
     assert ilc.phase == "identifying" and ilc.internals()["phase"] == 0
     loop = Loop(noise=0.002, seed=3)
     while ilc.phase == "identifying":
-        loop.run(ilc, N, rro_profile())
-    # identification ends at 12480 + (24 + 1 + 16) x 120 = 17400; 'identifying' lasts one revolution more
-    # (that revolution's PES still holds the last excitation), so learning shows with the block holding 17520
-    assert 17520 < loop.k <= 17520 + 40  # the block holding 17520 (blocks of at most 40 samples)
+        loop.run(ilc, N if loop.k < 17640 else 1, rro_profile())  # near the end, one block (5 samples) a call
+    # identification ends at 12480 + (25 + 1 + 17) x 120 = 17640; 'identifying' lasts one revolution more
+    # (that revolution's PES still holds the last excitation), so learning shows with the block holding 17760
+    assert 17760 < loop.k <= 17760 + 5  # the block holding 17760
     assert ilc.phase == "learning" and ilc.iteration == 1
     h = ilc.history
     # e_0 is the drive's own repeatable PES: its 3 sigma is that of S d (steady state) plus noise

@@ -11,13 +11,12 @@ from firmware_sim.disturbances import rro_profile
 from firmware_sim.drive import drive_info
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
+from hil.algorithms.dsp import SHAPING_START, noise_shaped_quantise
 from hil.algorithms.mfxlms import (
-    SHAPING_START,
     MfxLmsCompensator,
     filter_columns,
     filtered_regressor_table,
     model_uncertainty,
-    noise_shaped_quantise,
     parse_harmonics,
     process_sensitivity_system,
     regressor_table,

@@ -27,6 +27,7 @@ from hil.core import Channel, DriveInfo, ParameterError
 from hil.model.response import FrequencyResponse, all_harmonics, check_harmonics
 
 from .base import Compensator, Injection
+from .dsp import SHAPING_START, noise_shaped_quantise
 
 
 class IdentificationError(RuntimeError):
@@ -78,6 +79,23 @@ def shaped_lines(response: FrequencyResponse) -> np.ndarray:
     response, and a line the first pass measured poorly is not starved.
     """
     return (1 + response.relative_uncertainty) / np.abs(response.values)
+
+
+#: the cross-fade between blocks lasts 1/FADE of the first settle revolution (ours)
+FADE = 2
+
+
+def periodic_shaped_quantise(x: np.ndarray, lsb: float, limit: float) -> np.ndarray:
+    """One period of ``x`` on multiples of ``lsb`` within ``±limit``, rounded by second-order error feedback.
+
+    The error feedback (:func:`hil.algorithms.dsp.noise_shaped_quantise`) runs over two periods and
+    the second is kept, so the rounding error is (nearly) periodic and at high frequency: plain
+    rounding of a small multisine leaves an error at every harmonic, which the PES then carries.
+    """
+    x = np.asarray(x, dtype=float)
+    q, _ = noise_shaped_quantise(np.concatenate([x, x]), lsb, SHAPING_START)
+    top = np.floor(limit / lsb) * lsb
+    return np.clip(q[x.size:], -top, top)
 
 
 def next_boundary(sample: int, sectors: int) -> int:
@@ -141,9 +159,11 @@ class SensitivityMeasurement(Compensator):
         amp = 0.2 * full if amplitude is None else amplitude
         x = np.array([multisine(n, self.harmonics, amp, seed if b == 0 else (seed or 0, b), full, lines)
                       for b in range(int(excitations))])
-        lsb = info.dac_lsb if self.channel is Channel.DAC else info.ref_lsb_track
-        #: the multisines on the channel's wire resolution (what the drive applies), shape (excitations, N)
-        self.excitation = np.clip(np.rint(x / lsb) * lsb, -full, full)
+        #: the multisines on the channel's wire resolution (what the drive applies), shape (excitations, N);
+        #: on DAC the rounding error is shaped to high frequency, where R (a plant times S) is small
+        lsb = info.lsb(self.channel)
+        self.excitation = (np.array([periodic_shaped_quantise(row, lsb, full) for row in x])
+                           if self.channel is Channel.DAC else np.clip(np.rint(x / lsb) * lsb, -full, full))
         self.revolutions, self.settle, self.n_sigma = int(revolutions), int(settle), float(n_sigma)
         self.start: int | None = None  # first sample of the schedule (a revolution boundary)
         # [block 2b: +x_b, 2b + 1: -x_b; kept revolution; sector]
@@ -153,10 +173,11 @@ class SensitivityMeasurement(Compensator):
 
     @property
     def end(self) -> int | None:
-        """First sample after the schedule (``None`` before the first call)."""
+        """First sample after the schedule, its fade to zero included (``None`` before the first call)."""
         if self.start is None:
             return None
-        return self.start + self._pes.shape[0] * (self.settle + self.revolutions) * self.period
+        tail = 1 if self.settle else 0
+        return self.start + (self._pes.shape[0] * (self.settle + self.revolutions) + tail) * self.period
 
     @property
     def done(self) -> bool:
@@ -174,15 +195,30 @@ class SensitivityMeasurement(Compensator):
         block = np.where(rev < 0, -1, rev // per_block)
         return np.where(block < self._pes.shape[0], block, -1), rev % per_block - self.settle
 
+    def _block_values(self, block: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """``+x_b`` (block ``2b``), ``-x_b`` (block ``2b + 1``) at samples ``j``; zero outside the blocks."""
+        inside = (block >= 0) & (block < self._pes.shape[0])
+        values = np.zeros(j.size)
+        b = block[inside]
+        values[inside] = (1 - 2 * (b % 2)) * self.excitation[b // 2, j[inside] % self.period]
+        return values
+
     def _injection(self, first: int, n: int) -> Injection:
-        if self._restored is not None:
+        if self._restored is not None or self.start is None:
             return Injection(self.channel, first, np.zeros(n))
         j = first + np.arange(n)
-        block, _ = self._slots(j)
-        inside = block >= 0
-        values = np.zeros(n)
-        values[inside] = (1 - 2 * (block[inside] % 2)) * self.excitation[block[inside] // 2,
-                                                                          j[inside] % self.period]
+        per_block = (self.settle + self.revolutions) * self.period
+        offset = j - self.start
+        block = np.where(offset < 0, -1, offset // per_block)
+        values = self._block_values(block, j)
+        if self.settle:
+            # ours: a raised-cosine cross-fade from the previous block's injection over the first half of
+            # each settle revolution (and to zero after the last block): a step from +x to -x would kick
+            # the loop's rigid-body mode; the settle revolutions are discarded anyway
+            t = offset - np.maximum(block, 0) * per_block
+            fading = (block >= 0) & (block <= self._pes.shape[0]) & (t < self.period // FADE)
+            w = 0.5 - 0.5 * np.cos(np.pi * t[fading] / (self.period // FADE))
+            values[fading] = w * values[fading] + (1 - w) * self._block_values(block[fading] - 1, j[fading])
         return Injection(self.channel, first, values)
 
     def prime(self, first_sample: int) -> Injection:
