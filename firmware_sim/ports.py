@@ -72,6 +72,7 @@ class _Client:
     def __init__(self, sock: socket.socket):
         self.sock = sock
         self.buf = b""
+        self.out = bytearray()  # sent to it, not yet taken by its socket
         self.stage = "open"  # open -> rawmode -> wait -> active
         self.since = 0.0
 
@@ -82,6 +83,9 @@ class SocketcandServer(Port):
     #: after ``< rawmode >`` is acknowledged, frames are held back this long (or until the client
     #: sends one) so that python-can's handshake reads its ``< ok >`` alone
     SETTLE_S = 0.05
+    #: a client that leaves this much unread is gone (a bus never waits for a node that stopped
+    #: listening; blocking on it would also stall every other client): it is dropped
+    BACKLOG_BYTES = 8 << 20
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, channel: str = "can0"):
         self.channel = channel
@@ -101,13 +105,15 @@ class SocketcandServer(Port):
         except BlockingIOError:
             return
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        sock.setblocking(True)
-        sock.sendall(b"< hi >")
-        self.clients.append(_Client(sock))
+        sock.setblocking(False)
+        client = _Client(sock)
+        self.clients.append(client)
+        self._write(client, b"< hi >")
 
     def _drop(self, client: _Client) -> None:
-        self.clients.remove(client)
-        client.sock.close()
+        if client in self.clients:
+            self.clients.remove(client)
+            client.sock.close()
 
     def send(self, frames: list[Frame]) -> None:
         self._send_to([c for c in self.clients if self._ready(c)], frames)
@@ -124,22 +130,44 @@ class SocketcandServer(Port):
         stamp = f"{int(t)}.{int(t * 1e6) % 1000000:06d}"
         text = "".join(f"< frame {i:03X} {stamp} {d.hex().upper()} >" for i, d in frames).encode()
         for c in list(clients):
-            try:
-                c.sock.sendall(text)
-            except OSError:
+            self._write(c, text)
+
+    def _write(self, c: _Client, data: bytes) -> None:
+        """Queue ``data`` for ``c`` and send what its socket takes now, without waiting."""
+        c.out += data
+        try:
+            while c.out:
+                sent = c.sock.send(c.out)
+                del c.out[:sent]
+        except (BlockingIOError, InterruptedError):
+            if len(c.out) > self.BACKLOG_BYTES:
                 self._drop(c)
+        except OSError:
+            self._drop(c)
 
     def recv(self, timeout: float) -> list[tuple[int, bytes, float]]:
         socks = [self.listener] + [c.sock for c in self.clients]
-        ready, _, _ = select.select(socks, [], [], max(timeout, 0.0))
+        backlog = [c.sock for c in self.clients if c.out]
+        ready, writable, _ = select.select(socks, backlog, [], max(timeout, 0.0))
+        for s in writable:
+            client = next((c for c in self.clients if c.sock is s), None)
+            if client is not None:
+                self._write(client, b"")
         out: list[tuple[int, bytes, float]] = []
         now = time.perf_counter()
         for s in ready:
             if s is self.listener:
                 self._accept()
                 continue
-            client = next(c for c in self.clients if c.sock is s)
-            chunk = read_chunk(s)
+            client = next((c for c in self.clients if c.sock is s), None)
+            if client is None:  # dropped above
+                continue
+            try:
+                chunk = s.recv(65536)
+            except (BlockingIOError, InterruptedError):
+                continue
+            except OSError:
+                chunk = b""
             if not chunk:
                 self._drop(client)
                 continue
@@ -158,10 +186,10 @@ class SocketcandServer(Port):
         self.malformed += overflow
         for msg in messages:
             if c.stage == "open" and msg.startswith(b"< open"):
-                c.sock.sendall(b"< ok >")
+                self._write(c, b"< ok >")
                 c.stage = "rawmode"
             elif c.stage == "rawmode" and msg.startswith(b"< rawmode"):
-                c.sock.sendall(b"< ok >")
+                self._write(c, b"< ok >")
                 c.stage, c.since = "wait", time.perf_counter()
             elif (m := _SEND.fullmatch(msg)) is not None:
                 data = bytes(int(x, 16) for x in m.group(3).split())

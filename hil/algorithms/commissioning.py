@@ -11,9 +11,11 @@ from an identified model, every design here starts from this measurement, not fr
 PES budget (ours): each excitation is sized from what the drive answered to a smaller one, so
 that the excitation's PES has ``sigma_x = sqrt(ratio_used^2 - 1) x`` the baseline's sigma
 (``ratio_used`` = 30 % of the way to the budget's 3-sigma ratio, which leaves room for the NRRO's spread
-per revolution) and its peak plus the baseline's stays below 3/4 of the budget's ``|PES|``; the
-uncertainty target is then met by averaging more periods (amplitude traded for time). A
-revolution beyond the budget aborts commissioning at once (zero injection). The plan is a pure
+from one budget window to the next; where the wire's resolution allows nothing smaller, up to 60 %)
+and its peak plus the baseline's stays below 3/4 of the budget's ``|PES|``; the uncertainty target
+is then met by averaging more periods (amplitude traded for time). A budget window (the last
+revolutions of at least 1024 samples) beyond the budget aborts commissioning at once (zero
+injection). The plan is a pure
 object: the runtime runs :attr:`Commissioning.step` (one compensator on one channel) until it is
 ``done`` and calls :meth:`Commissioning.advance`, re-engaging when the channel changes.
 """
@@ -46,6 +48,13 @@ MAX_FIT_ERROR = 0.15
 MAX_UNCERTAINTY = 0.3
 #: amplitude growth per probe while the response is too small to size the excitation
 PROBE_GROWTH = 8.0
+#: an excitation is sized to take the PES 3-sigma this fraction of the way to the budget's (design target),
+#: never beyond LIMIT_FRACTION (room for the NRRO's spread from one budget window to the next)
+TARGET_FRACTION = 0.3
+LIMIT_FRACTION = 0.6
+#: the budget's PES 3-sigma is taken over at least this many samples (whole revolutions): its relative
+#: standard error is then about 1 / sqrt(2 x 1024) = 2 % for white noise
+WINDOW_SAMPLES = 1024
 PROBES = 6
 
 
@@ -59,7 +68,8 @@ class Budget:
 
     Parameters
     ----------
-    pes_3sigma_ratio : PES 3-sigma of any revolution while measuring, at most this x the baseline's, > 1
+    pes_3sigma_ratio : PES 3-sigma while measuring (every revolution, over the last ``WINDOW_SAMPLES``),
+        at most this x the baseline's, > 1
     pes_abs_max_track : |PES| of any sample below this [track], > 0
     seconds : drive time for the whole commissioning, > 0
     baseline_revolutions : revolutions of the zero-injection baseline, >= 16
@@ -147,7 +157,7 @@ class Commissioning:
         self.stage = "baseline"
         self.step: Compensator = BaselineCapture(info, self.lookahead, self.budget.baseline_revolutions)
         self.samples = 0  # drive samples seen while commissioning
-        self.pes_3sigma_max = 0.0  # worst revolution while exciting [track]
+        self.pes_3sigma_max = 0.0  # worst budget window while exciting [track]
         self.pes_abs_max = 0.0
         self.error: str | None = None
         self.baseline = None
@@ -155,6 +165,9 @@ class Commissioning:
         self._probe: dict[Channel, tuple[float, int]] = {}  # channel -> (amplitude, probes so far)
         self._order = [Channel.DAC, Channel.REF]
         self._result: DriveModelFile | None = None
+        #: revolutions in the budget's 3-sigma window
+        self.window = -(-WINDOW_SAMPLES // info.sectors)
+        self._recent: list[np.ndarray] = []
 
     # ---- what the runtime calls ------------------------------------------------------------
     @property
@@ -162,11 +175,19 @@ class Commissioning:
         return self._result is not None or self.error is not None
 
     def revolution(self, pes: np.ndarray) -> str | None:
-        """Account for one whole revolution of PES; returns why the budget is broken (then abort), else None."""
+        """Account for one whole revolution of PES; returns why the budget is broken (then abort), else None.
+
+        The 3-sigma is that of the last :attr:`window` revolutions (at least ``WINDOW_SAMPLES``
+        samples): on a drive of few sectors one revolution's 3-sigma scatters by tens of percent
+        about the baseline's even with nothing injected (perez2008, 78 sectors: 0.56-1.47 x).
+        ``|PES|`` is checked on every sample.
+        """
         self.samples += pes.size
         if self.baseline is None:
             return None
-        s3, peak = 3 * float(np.std(pes)), float(np.max(np.abs(pes)))
+        self._recent.append(np.asarray(pes, dtype=float))
+        del self._recent[:-self.window]
+        s3, peak = 3 * float(np.std(np.concatenate(self._recent))), float(np.max(np.abs(pes)))
         self.pes_3sigma_max, self.pes_abs_max = max(self.pes_3sigma_max, s3), max(self.pes_abs_max, peak)
         limit = self.budget.pes_3sigma_ratio * self.baseline.pes_3sigma
         if s3 > limit:
@@ -258,8 +279,9 @@ class Commissioning:
             self.info, self.lookahead, channel, amplitude=amp, revolutions=2 ** min(tries + 1, 5), excitations=2,
             settle=1, seed=tries))  # a weak answer is averaged longer each time, as well as excited harder
 
-    def _target_sigma(self) -> float:
-        ratio = 1 + 0.3 * (self.budget.pes_3sigma_ratio - 1)
+    def _target_sigma(self, fraction: float = TARGET_FRACTION) -> float:
+        """Sigma of an excitation's PES that takes the PES 3-sigma ``fraction`` of the way to the budget's."""
+        ratio = 1 + fraction * (self.budget.pes_3sigma_ratio - 1)
         return float(np.sqrt(ratio ** 2 - 1) * self.baseline.pes_3sigma / 3)
 
     def _growth(self, channel: Channel, measured: FrequencyResponse, amp: float) -> float:
@@ -303,7 +325,8 @@ class Commissioning:
         left = self.budget.seconds * self.info.fs_hz - self.samples
         per_rev = 2 * excitations * period
         revolutions = int(min(revolutions, max(2, (0.45 * left - 2 * excitations * period) // per_rev)))
-        for _ in range(4):  # the wire's rounding changes the excitation: check the one that will be sent
+        best = (np.inf, None)
+        for _ in range(8):  # the wire's rounding changes the excitation: check the one that will be sent
             step = SensitivityMeasurement(self.info, self.lookahead, channel, harmonics, amplitude=scale * full,
                                           revolutions=revolutions, settle=1, lines=lines, period=period,
                                           excitations=excitations, seed=7)
@@ -311,8 +334,15 @@ class Commissioning:
             over = max(float(np.std(pes, axis=1).max()) / self._target_sigma(), float(np.max(np.abs(pes))) / room)
             if over <= 1.0:
                 return step
+            best = min(best, (over, step), key=lambda b: b[0])
             scale /= 1.1 * over
-        raise CommissioningError(f"no {channel.name} excitation fits the budget (predicted {over:.2f} x over)")
+        # a drive whose one LSB already moves the PES a lot: the rounding, not the amplitude, sets the
+        # excitation's PES; the smallest one is taken while it stays within the budget's limit
+        over, step = best
+        if over * self._target_sigma() <= self._target_sigma(LIMIT_FRACTION):
+            return step
+        raise CommissioningError(f"no {channel.name} excitation fits the budget (the smallest one the wire's "
+                                 f"resolution allows is predicted {over:.2f} x the design target)")
 
     def _line_noise(self, freq_hz: np.ndarray, period: int) -> np.ndarray:
         """Std of the PES noise's DFT line over one excitation period, interpolated from the baseline."""

@@ -678,6 +678,8 @@ class Service:
         self._retry_at = time.perf_counter() + self.policy.retry_s
         old = self.loop
         link = None
+        if self.reopen is not None and self._own_link:
+            old.link.close()  # first, so that the drive stops sending to a connection nobody reads
         try:
             link = self.reopen() if self.reopen is not None else old.link
             loop = CompensatorLoop(link, **self._loop_args)
@@ -686,8 +688,6 @@ class Service:
                 link.close()
             return False
         if link is not old.link:
-            if self._own_link:
-                old.link.close()
             self._own_link = True
         loop.counters, loop.on_injection = old.counters, self._record_injection
         if loop.info != self.info:  # another drive answers: what was learned does not apply to it
