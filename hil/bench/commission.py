@@ -203,32 +203,14 @@ def score(model: DriveModelFile, preset: str, seed: int = 1, plant_index: int = 
 def bench_commission(preset: str = "graham2006", seed: int = 1, plant_index: int = 0,
                      params: dict[str, Any] | None = None) -> dict[str, Any]:
     """Commission a lockstep drive process of ``preset`` and score the model (module doc); the bench's JSON."""
-    from hil.algorithms.commissioning import BaselineCapture, CommissioningError
-    from hil.runtime.service import running_service
-
     from .harness import drive_process
+    from .product import commission_over
 
     extra = ("--plant-index", str(plant_index)) if plant_index else ()
     t0 = time.perf_counter()
-    seen: dict[str, Any] = {"baseline": None, "plan": None, "stages": []}
     with drive_process(preset, "lockstep", seed=seed, extra=extra) as (_, url):
-        with running_service(url) as svc:
-            def progress(p: dict) -> None:
-                plan = svc.commissioning
-                if plan is not None:
-                    seen["plan"] = plan  # kept: the service drops a plan that stopped
-                    if isinstance(plan.step, BaselineCapture):
-                        seen["baseline"] = plan.step
-                seen["stages"].append({k: p[k] for k in ("stage", "seconds", "pes_3sigma_max_pct")})
-                _progress(f"{preset}: {p['stage']} at {p['seconds']} s of drive time "
-                          f"(worst revolution {p['pes_3sigma_max_pct']} %, wall {time.perf_counter() - t0:.1f} s)")
-
-            try:
-                model: DriveModelFile | None = svc.commission(dict(params or {}), progress=progress)
-                error = None
-            except CommissioningError as exc:
-                model, error = None, str(exc)
-            history = [h for h in svc.history if h.get("state") == "commissioning"]
+        model, error, seen = commission_over(url, params, progress=lambda m: _progress(f"{preset}: {m}"))
+    history = seen["history"]
     wall = time.perf_counter() - t0
     observed = {"revolutions": len(history),
                 "pes_3sigma_max_pct": _r(max((h["pes_3sigma_pct"] for h in history), default=float("nan")))}

@@ -1,10 +1,13 @@
 """``hil bench ilc``: the DCRS learning of Graham & de Callafon (2006) over the link, in lockstep.
 
-The drive runs in its own process; the compensator measures S through the REF
-channel (two-pass shaped multisine), designs the learning filter (eqs. 15, 17-18,
-robust check 22/24) and learns with ``gamma_i`` decreasing over ``averaging``
-iterations. Each table's PES is split into RRO/NRRO over its own revolutions
-(:func:`~hil.algorithms.stats.pes_stats`); the last table is then frozen and measured over
+The drive runs in its own process. As ``hil run --method ilc`` does, the bench commissions it
+(:mod:`hil.bench.product`: S measured within the PES budget, the floor estimated) and builds the
+compensator from that model (:func:`hil.algorithms.design.design_ilc`: learning filter from the
+measured S, eqs. 15, 17-18, robust check 22/24; stop rule from the estimated floor); ``--model truth``
+designs from the oracle model instead, and by default both legs run on the same drive and seed so
+that ``final_pes_3sigma_pct`` stands beside ``oracle_final_pes_3sigma_pct``. Each table's PES is split
+into RRO/NRRO over its own revolutions (:func:`~hil.algorithms.stats.pes_stats`); the last table (or
+the one in effect when the stop rule ended learning) is then frozen and measured over
 ``verify_revolutions``. Every figure is in percent of track pitch and is set beside:
 
 - the floor: the same drive, same noise seed, repeatable content off, over the same
@@ -18,6 +21,7 @@ iterations. Each table's PES is split into RRO/NRRO over its own revolutions
 from __future__ import annotations
 
 import sys
+from typing import Any
 
 import numpy as np
 
@@ -25,7 +29,7 @@ from firmware_sim.drive import EmulatedDrive
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
 from hil.algorithms.base import ZeroInjection
-from hil.algorithms.ilc import IlcCompensator
+from hil.algorithms.registry import build
 from hil.algorithms.stats import RevolutionAccumulator, pes_stats, three_sigma_pct
 from hil.core import Channel, ParameterError
 from hil.model.response import all_harmonics
@@ -34,6 +38,7 @@ from hil.protocol.link import Link
 from hil.runtime.loop import CompensatorLoop
 
 from .harness import drive_process
+from .product import bench_model
 
 SETTLE_REVOLUTIONS = 2  # revolutions skipped after engaging
 TARGET_ITERATION = 4  # the issue's targets are read after this many iterations
@@ -79,8 +84,29 @@ def _row(iteration: int, revs: np.ndarray, floor: np.ndarray, truth: np.ndarray,
 
 def bench_ilc(preset: str = "graham2006", iterations: int = 6, seed: int = 1, plant_index: int = 0,
               plot: str | None = None, gamma: float = 1.0, revolutions: int = 16, averaging: int = 8,
-              verify_revolutions: int = 64, baseline_revolutions: int = 32) -> dict:
-    """Run ILC for ``iterations`` iterations, then measure the last table; returns the bench's JSON object."""
+              verify_revolutions: int = 64, baseline_revolutions: int = 32, model: str = "commission",
+              oracle: bool = True) -> dict:
+    """ILC designed from ``model`` (``commission`` or ``truth``) for up to ``iterations`` iterations, then the
+    last table measured; with ``oracle`` (and ``model="commission"``) the same run designed from the truth
+    follows on a fresh drive of the same seed. Returns the bench's JSON object."""
+    result = _ilc_leg(preset, iterations, seed, plant_index, plot, gamma, revolutions, averaging,
+                      verify_revolutions, baseline_revolutions, model)
+    if oracle and model == "commission":
+        _progress("the same run designed from the oracle model (--model truth)")
+        truth = _ilc_leg(preset, iterations, seed, plant_index, None, gamma, revolutions, averaging,
+                         verify_revolutions, baseline_revolutions, "truth")
+        result["oracle_final_pes_3sigma_pct"] = truth["final_pes_3sigma_pct"]
+        result["oracle_final_over_floor"] = truth["final_over_floor"]
+        # the two legs end at different drive revolutions (commissioning takes drive time): each is
+        # judged against its own floor over its own revolutions, and the ratios are compared
+        result["final_over_oracle"] = round(result["final_over_floor"] / truth["final_over_floor"], 4)
+        result["within_3pct_of_oracle"] = bool(result["final_over_oracle"] <= 1.03)
+    return result
+
+
+def _ilc_leg(preset: str, iterations: int, seed: int, plant_index: int, plot: str | None, gamma: float,
+             revolutions: int, averaging: int, verify_revolutions: int, baseline_revolutions: int,
+             source: str) -> dict:
     if iterations < 1:
         raise ParameterError("iterations", iterations, ">= 1")
     p = load_preset(preset)
@@ -91,18 +117,21 @@ def bench_ilc(preset: str = "graham2006", iterations: int = 6, seed: int = 1, pl
     tables: dict[int, np.ndarray] = {0: np.zeros(n)}
     gammas: dict[int, float] = {0: 0.0}
     with drive_process(preset, "lockstep", seed=seed, extra=extra) as (_, url):
+        drive_model = bench_model(source, url, preset, seed, plant_index, tag="bench ilc")
         with Link.open(url) as link:
             loop = CompensatorLoop(link, lookahead=n)
             acc = RevolutionAccumulator(n, window=1)
             info = loop.info
             loop.engage(ZeroInjection(info, loop.lookahead, Channel.REF), ramp_in=False)
-            ilc = IlcCompensator(info, loop.lookahead, step_size=gamma, revolutions=revolutions, averaging=averaging)
+            ilc = build("ilc", info, loop.lookahead, {"step_size": gamma, "revolutions": revolutions,
+                                                      "averaging": averaging}, drive_model)
             switches: list[tuple[int, int]] = [(0, 0)]  # (first sample of a table, its iteration)
-            state = {"engaged_ilc": False}
+            state: dict[str, Any] = {"engaged_ilc": False, "last": iterations}
 
             def on_pes(k: int, pes: np.ndarray) -> bool:
                 for r, row in acc.feed(k, pes):
-                    if r < SETTLE_REVOLUTIONS:
+                    state.setdefault("first", r)
+                    if r < state["first"] + SETTLE_REVOLUTIONS:
                         continue
                     if not state["engaged_ilc"]:
                         labelled.setdefault(0, []).append(row)
@@ -110,7 +139,7 @@ def bench_ilc(preset: str = "graham2006", iterations: int = 6, seed: int = 1, pl
                         if len(labelled[0]) == baseline_revolutions:
                             loop.switch(ilc)
                             state["engaged_ilc"] = True
-                            _progress(f"baseline done at revolution {r}; measuring S and learning")
+                            _progress(f"baseline done at revolution {r}; learning")
                         continue
                     start, it = switches[-1]
                     if it and r * n >= start + ilc.settle * n:
@@ -123,10 +152,16 @@ def bench_ilc(preset: str = "graham2006", iterations: int = 6, seed: int = 1, pl
                     _progress(f"iteration {ilc.iteration} (gamma {ilc.gamma:.3f}, table from sample {ilc.table_start})")
                     if ilc.iteration == iterations:
                         ilc.freeze()  # the last table stays: measure it over verify_revolutions
-                return len(labelled.get(iterations, [])) >= verify_revolutions
+                if state["engaged_ilc"] and ilc.phase == "converged" and state["last"] == iterations \
+                        and ilc.iteration < iterations:
+                    state["last"] = ilc.iteration  # the stop rule ended learning: measure this table
+                    _progress(f"converged at iteration {ilc.iteration} (the design's stop rule)")
+                    ilc.freeze()
+                return len(labelled.get(state["last"], [])) >= verify_revolutions
 
             loop.run(on_pes, seconds=600)
             loop.disengage()
+    iterations = state["last"]
     # the floor over the same revolutions, and the drive's truth
     end_rev = max(index[iterations]) + 1
     floor = EmulatedDrive(p, seed=seed, plant_index=plant_index, repeatable=False).run(end_rev * n).reshape(-1, n)
@@ -144,7 +179,7 @@ def bench_ilc(preset: str = "graham2006", iterations: int = 6, seed: int = 1, pl
         return round(100 * (1 - at[key] / base[key]), 2)
 
     result = {
-        "method": "ilc", "preset": preset, "seed": seed, "plant_index": plant_index,
+        "method": "ilc", "preset": preset, "seed": seed, "plant_index": plant_index, "model": source,
         "revolutions": revolutions, "averaging": averaging, "step_size": gamma,
         "baseline_pes_3sigma_pct": base["pes_3sigma_pct"],
         "baseline_rro_3sigma_pct": base["rro_3sigma_pct"],
