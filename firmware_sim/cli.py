@@ -55,16 +55,61 @@ def truth(drive: EmulatedDrive, freq_hz: list[float] | None, revolution: int) ->
             "revolution": revolution, "rro_track": drive.truth(revolution)["rro_track"].tolist()}
 
 
+LINK_ALLOWED = "socketcand://HOST:PORT (PORT 0: a free one) or socketcan://CHANNEL"
+
+
+class UsageError(ValueError):
+    """Bad input: one line on stderr naming the option, the value and what is allowed; exit status 2."""
+
+    def __init__(self, field: str, value: object, allowed: str, why: str = ""):
+        super().__init__(f"{field} {str(value)!r}: {why + '; ' if why else ''}allowed: {allowed}")
+
+
 def open_port(link: str) -> Port:
     """``socketcand://HOST:PORT`` (this process serves it) or ``socketcan://CHANNEL``."""
     url = urlparse(link)
     if url.scheme == "socketcand":
-        return SocketcandServer(url.hostname or "127.0.0.1", url.port or 0)
+        try:
+            port = url.port or 0
+        except ValueError as exc:  # out of range, not a number
+            raise UsageError("--link", link, LINK_ALLOWED, str(exc)) from None
+        try:
+            return SocketcandServer(url.hostname or "127.0.0.1", port)
+        except OSError as exc:
+            raise UsageError("--link", link, "a free local address to listen on (PORT 0 picks one)",
+                             exc.strerror or str(exc)) from None
     if url.scheme == "socketcan":
         import can
 
-        return BusPort(can.Bus(interface="socketcan", channel=url.netloc or url.path.lstrip("/"), fd=True))
-    raise ValueError(f"--link {link!r}: allowed socketcand://HOST:PORT or socketcan://CHANNEL")
+        channel = url.netloc or url.path.lstrip("/")
+        try:
+            return BusPort(can.Bus(interface="socketcan", channel=channel, fd=True))
+        except (OSError, can.CanError) as exc:
+            raise UsageError("--link", link, "an existing SocketCAN interface (tools/vcan-up.sh brings up vcan0)",
+                             str(exc)) from None
+    raise UsageError("--link", link, LINK_ALLOWED, f"unknown scheme {url.scheme!r}" if url.scheme else "no scheme")
+
+
+def _frequencies(text: str | None) -> list[float] | None:
+    if not text:
+        return None
+    try:
+        freq = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise UsageError("--freq", text, "comma-separated frequencies in Hz, e.g. 70,140.5") from None
+    if not all(np.isfinite(f) and f >= 0 for f in freq):
+        raise UsageError("--freq", text, "finite frequencies >= 0 Hz")
+    return freq
+
+
+def _load(name: str):
+    try:
+        return load_preset(name)
+    except PresetError as exc:
+        raise UsageError("--preset", name, f"a shipped preset ({', '.join(known_presets())}) or a path to a "
+                         "preset .toml file", str(exc)) from None
+    except OSError as exc:  # a directory named *.toml, no permission, ...
+        raise UsageError("--preset", name, "a readable preset .toml file", exc.strerror or str(exc)) from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -89,16 +134,29 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore")
     try:
-        preset = load_preset(args.preset)
-    except PresetError as exc:
+        return _run(args)
+    except UsageError as exc:
         print(f"firmware-sim: {exc}", file=sys.stderr)
         return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    for name in ("seconds", "watchdog"):
+        value = getattr(args, name)
+        if value is not None and not value > 0:
+            raise UsageError(f"--{name}", value, "a number of seconds > 0")
+    for name in ("seed", "plant_index", "revolution"):
+        if getattr(args, name) < 0:
+            raise UsageError(f"--{name.replace('_', '-')}", getattr(args, name), "an integer >= 0")
+    preset = _load(args.preset)
     if args.rro_seed is not None:
         preset = dataclasses.replace(preset, rro=dataclasses.replace(preset.rro, seed=args.rro_seed))
-    drive = EmulatedDrive(preset, seed=args.seed, plant_index=args.plant_index, repeatable=not args.no_rro)
+    try:
+        drive = EmulatedDrive(preset, seed=args.seed, plant_index=args.plant_index, repeatable=not args.no_rro)
+    except PresetError as exc:
+        raise UsageError("--preset", args.preset, "a preset describing a stable drive", str(exc)) from None
     if args.truth:
-        freq = [float(x) for x in args.freq.split(",")] if args.freq else None
-        print(json.dumps(truth(drive, freq, args.revolution)))
+        print(json.dumps(truth(drive, _frequencies(args.freq), args.revolution)))
         return 0
     if args.describe:
         d = describe(drive)
@@ -108,11 +166,7 @@ def main(argv: list[str] | None = None) -> int:
             for k, v in d.items():
                 print(f"{k:32s} {v}")
         return 0
-    try:
-        port = open_port(args.link)
-    except (ValueError, OSError) as exc:
-        print(f"firmware-sim: {exc}", file=sys.stderr)
-        return 2
+    port = open_port(args.link)
     node = DriveNode(drive, port, mode=args.mode, policy=args.policy, watchdog_s=args.watchdog)
     drive.run(0)  # compile the servo loop before announcing readiness
     from hil.runtime.priority import raise_priority
