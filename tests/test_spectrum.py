@@ -15,6 +15,7 @@ from hil.algorithms.spectrum import (
     detect_lines,
     periods_from_hz,
     periods_from_lines,
+    rro_changed,
     rro_harmonics,
 )
 from hil.algorithms.stats import pes_stats
@@ -218,3 +219,27 @@ def test_bad_records_are_named():
         baseline_statistics(np.zeros((1, 78)))
     with pytest.raises(ParameterError, match="false_alarms"):
         rro_harmonics(baseline_statistics(np.ones((4, 78))), false_alarms=0)
+
+
+@pytest.mark.parametrize("name", ["perez2008", "graham2006", "shahsavari2014", "untuned-b"])
+def test_rro_change_not_seen_in_a_steady_baseline(name):
+    # 128 steady revolutions of each drive (lines and coloured NRRO on), seeds 1-4: the halves' means
+    # differ by about their noise (measured ratios 0.44-1.61; threshold 3)
+    for seed in (1, 2, 3, 4):
+        assert rro_changed(record(name, seed, 128)) is None
+
+
+def test_rro_change_seen_where_the_profile_switches():
+    # shahsavari2014 switches its RRO profile at revolution 50: a 128-revolution record from revolution 0
+    # holds both profiles (the floor from its spread would be inflated ~2.5 x)
+    p = load_preset("shahsavari2014")
+    revs = EmulatedDrive(p, seed=1).run(128 * p.sectors).reshape(128, p.sectors)
+    ratio = rro_changed(revs)
+    assert ratio is not None and ratio > 10
+    # an independent synthetic check: white noise (sigma 1) with a step of 1 in every sector at revolution 40:
+    # the halves' means differ by 1 - 24/64 = 0.625, D = 0.39 + E[D], E[D] = 2/64 = 0.031: ratio ~ 13.5
+    rng = np.random.default_rng(5)
+    x = rng.standard_normal((128, 100))
+    assert rro_changed(x) is None
+    x[40:] += 1.0
+    assert rro_changed(x) == pytest.approx(13.5, rel=0.15)

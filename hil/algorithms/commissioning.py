@@ -34,7 +34,7 @@ from hil.model.response import FrequencyResponse, all_harmonics
 
 from .base import Compensator, Injection
 from .identification import IdentificationError, SensitivityMeasurement, next_boundary
-from .spectrum import baseline_statistics, detect_lines
+from .spectrum import baseline_statistics, detect_lines, rro_changed
 
 #: the fit grid is this many times finer than the rotation harmonics
 GRID = 4
@@ -56,6 +56,8 @@ LIMIT_FRACTION = 0.6
 #: standard error is then about 1 / sqrt(2 x 1024) = 2 % for white noise
 WINDOW_SAMPLES = 1024
 PROBES = 6
+#: baselines recorded again when the RRO changed within one, before commissioning gives up
+BASELINE_TRIES = 2
 
 
 class CommissioningError(HilError, RuntimeError):
@@ -165,6 +167,7 @@ class Commissioning:
         self._probe: dict[Channel, tuple[float, int]] = {}  # channel -> (amplitude, probes so far)
         self._order = [Channel.DAC, Channel.REF]
         self._result: DriveModelFile | None = None
+        self._baseline_tries = 0
         #: revolutions in the budget's 3-sigma window
         self.window = -(-WINDOW_SAMPLES // info.sectors)
         self._recent: list[np.ndarray] = []
@@ -228,6 +231,14 @@ class Commissioning:
     def _advance(self) -> None:
         step = self.step
         if isinstance(step, BaselineCapture):
+            changed = rro_changed(step.pes)
+            if changed is not None:
+                self._baseline_tries += 1
+                if self._baseline_tries > BASELINE_TRIES:
+                    raise CommissioningError(f"the RRO changed within each of {self._baseline_tries} baselines "
+                                             f"(the halves differ {changed:.1f} x their noise): no steady baseline")
+                self._start("baseline", BaselineCapture(self.info, self.lookahead, self.budget.baseline_revolutions))
+                return
             self.baseline = baseline_statistics(step.pes)
             self._baseline_pes = step.pes
             self._next_probe(self._order[0], None)

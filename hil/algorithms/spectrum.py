@@ -151,6 +151,32 @@ def baseline_statistics(revs: np.ndarray) -> Baseline:
                     harmonic_amplitude=np.abs(mean), harmonic_stderr=stderr, revolutions=m)
 
 
+#: the halves' mean RRO differ by this many times the power their noise explains: the RRO changed
+RRO_CHANGE_RATIO = 3.0
+
+
+def rro_changed(revs: np.ndarray) -> float | None:
+    """Whether the repeatable PES changed within a baseline record: the ratio, or None if it did not.
+
+    The mean revolution of the first and of the second half of ``revs`` (M, N) differ by
+    ``D = mean_s (m_1 - m_2)^2``; with stationary RRO only the NRRO is left in it,
+    ``E[D] = sigma^2 (1/M_1 + 1/M_2)`` with ``sigma^2`` the halves' pooled revolution-to-revolution
+    variance. A change (a new RRO profile, a head switch, a thermal step) makes ``D`` many times
+    that: above :data:`RRO_CHANGE_RATIO` the record is not one baseline (its spread would inflate the
+    floor by the change's power; 1.9-2.5 x on drives whose RRO switched within the record). Ours.
+    """
+    x = np.asarray(revs, dtype=float)
+    x = x[np.all(np.isfinite(x), axis=1)]
+    h = x.shape[0] // 2
+    if h < 2:
+        return None
+    a, b = x[:h], x[h:]
+    pooled = (np.sum((a - a.mean(0)) ** 2) + np.sum((b - b.mean(0)) ** 2)) / (x.shape[1] * (x.shape[0] - 2))
+    expected = pooled * (1 / a.shape[0] + 1 / b.shape[0])
+    ratio = float(np.mean((a.mean(0) - b.mean(0)) ** 2) / max(expected, 1e-300))
+    return ratio if ratio > RRO_CHANGE_RATIO else None
+
+
 def rro_harmonics(baseline: Baseline, n_sigma: float | None = None, false_alarms: float = 1.0) -> np.ndarray:
     """Rotation harmonics ``k`` in ``1 .. N // 2`` whose RRO line stands above the noise of the mean.
 
