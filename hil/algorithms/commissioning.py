@@ -55,7 +55,7 @@ LIMIT_FRACTION = 0.6
 #: the budget's PES 3-sigma is taken over at least this many samples (whole revolutions): its relative
 #: standard error is then about 1 / sqrt(2 x 1024) = 2 % for white noise
 WINDOW_SAMPLES = 1024
-PROBES = 6
+PROBES = 8
 #: baselines recorded again when the RRO changed within one, before commissioning gives up
 BASELINE_TRIES = 2
 
@@ -241,7 +241,7 @@ class Commissioning:
                 return
             self.baseline = baseline_statistics(step.pes)
             self._baseline_pes = step.pes
-            self._next_probe(self._order[0], None)
+            self._next_probe(self._order[0])
             return
         channel = step.channel
         key = "s" if channel is Channel.REF else "r"
@@ -251,7 +251,7 @@ class Commissioning:
             except IdentificationError:
                 measured = None
             if measured is None or self._too_small(step, measured):
-                self._next_probe(channel, measured)
+                self._next_probe(channel, step, measured)
                 return
             self._start(f"{key}_harmonics", self._sized(channel, measured, all_harmonics(self.info.sectors),
                                                         self.info.sectors, LINE_ERROR))
@@ -270,21 +270,32 @@ class Commissioning:
         self.responses[f"{key}_grid"] = step.result()
         rest = [c for c in self._order if f"{'s' if c is Channel.REF else 'r'}_grid" not in self.responses]
         if rest:
-            self._next_probe(rest[0], None)
+            self._next_probe(rest[0])
         else:
             self._result = self._build()
 
     def _start(self, stage: str, step: Compensator) -> None:
         self.stage, self.step = stage, step
 
-    def _next_probe(self, channel: Channel, measured: FrequencyResponse | None) -> None:
-        """An equal-line multisine, first of one LSB peak, then larger until the response can be sized."""
+    def _next_probe(self, channel: Channel, last: SensitivityMeasurement | None = None,
+                    measured: FrequencyResponse | None = None) -> None:
+        """An equal-line multisine, first of one LSB peak, then larger until the response can be sized.
+
+        Each probe grows from the last one's answer: by the ratio of the target to the PES it caused
+        (:meth:`~.identification.SensitivityMeasurement.answer_sigma`, an upper estimate, so never
+        faster than the drive's answer allows), and by no more than the response estimate predicts.
+        """
         lsb, full = self.info.lsb(channel), self.amplitude * self.info.full_scale(channel)
-        amp, tries = self._probe.get(channel, (lsb / PROBE_GROWTH, 0))
+        amp, tries = self._probe.get(channel, (lsb, 0))
         if tries >= PROBES or amp >= full:
             raise CommissioningError(f"the PES did not respond to the {channel.name} excitation up to "
                                      f"{amp:.3g} ({amp / self.info.full_scale(channel):.0%} of full scale)")
-        amp = min(full, amp * (PROBE_GROWTH if measured is None else self._growth(channel, measured, amp)))
+        if last is not None:
+            answer = last.answer_sigma()
+            growth = PROBE_GROWTH if not answer > 0 else self._target_sigma() / answer
+            if measured is not None:
+                growth = min(growth, self._growth(channel, measured, amp))
+            amp = min(full, amp * float(np.clip(growth, 1.0, PROBE_GROWTH)))
         self._probe[channel] = (amp, tries + 1)
         self._start(f"probe_{channel.name.lower()}", SensitivityMeasurement(
             self.info, self.lookahead, channel, amplitude=amp, revolutions=2 ** min(tries + 1, 5), excitations=2,

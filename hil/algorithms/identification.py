@@ -252,16 +252,17 @@ class SensitivityMeasurement(Compensator):
                                       f"{self._pes.shape[0] // 2 * self.revolutions}; need >= 2 "
                                       "(PES blocks were lost)")
         value = per_rev.mean(axis=0)
-        # a response line far below the PES resolution is no measurement (a deaf channel)
+        # a response line far below the PES resolution is no measurement: every line so is a deaf
+        # channel; some lines so are lines within the noise, kept with their (large) spread as bounds
         line = 2 / n * np.abs(value) * np.abs(x).min(axis=(0, 1))
-        bad = h[~(line >= 1e-3 * self.info.pes_lsb_track)]
-        if bad.size:
-            raise IdentificationError(f"zero (singular) response estimate at harmonic(s) {self._hz(bad)}: "
+        deaf = ~(line >= 1e-3 * self.info.pes_lsb_track)
+        if np.all(deaf):
+            raise IdentificationError(f"zero (singular) response estimate at harmonic(s) {self._hz(h)}: "
                                       f"the PES did not respond to the {self.channel.name} excitation")
-        rel = per_rev / value
+        rel = per_rev / np.where(value == 0, 1e-300, value)
         sem = self.n_sigma / np.sqrt(rel.shape[0])
-        beta = sem * np.std(np.abs(rel), axis=0, ddof=1)
-        phi = np.minimum(sem * np.std(np.angle(rel), axis=0, ddof=1), np.pi)
+        beta = np.minimum(sem * np.std(np.abs(rel), axis=0, ddof=1), 1e12)
+        phi = np.where(deaf, np.pi, np.minimum(sem * np.std(np.angle(rel), axis=0, ddof=1), np.pi))
         if np.all(beta >= 1):
             raise IdentificationError(f"response indistinguishable from noise at every harmonic (relative "
                                       f"{self.n_sigma:g}-sigma spread >= 1 at {self._hz(h)}): the PES did "
@@ -270,6 +271,19 @@ class SensitivityMeasurement(Compensator):
             value[-1] = value[-1].real
         return FrequencyResponse(h, value, n, self.info.fs_hz, self.channel, beta, beta.copy(), phi,
                                  rel.shape[0])
+
+    def answer_sigma(self) -> float:
+        """Standard deviation of the PES the excitation caused, noise included (an upper estimate).
+
+        ``(pes+ - pes-) / 2`` averaged over each excitation's complete revolution pairs is ``-H x``
+        plus the NRRO left in that mean; its power (averaged over the excitations) bounds the
+        excitation's share of the PES from above. Defined whenever two blocks of PES are complete,
+        even where :meth:`result` is refused (a deaf line, an answer within the noise).
+        """
+        half = (self._pes[0::2] - self._pes[1::2]) / 2  # (excitations, revolutions, period)
+        power = [float(np.mean(np.mean(d[np.all(np.isfinite(d), axis=1)], axis=0) ** 2))
+                 for d in half if np.all(np.isfinite(d), axis=1).any()]
+        return float(np.sqrt(np.mean(power))) if power else float("nan")
 
     def repeatable(self) -> np.ndarray:
         """The PES without the excitation: ``(pes+ + pes-) / 2`` per complete revolution pair, shape (pairs, N).

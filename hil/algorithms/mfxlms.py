@@ -587,7 +587,7 @@ class MfxLmsCompensator(Compensator):
         if weights.shape != (h,) or not np.all((weights > 0) & (weights <= 1)):
             raise ParameterError("step_weights", f"shape {weights.shape}, range [{weights.min(initial=0):.3g}, "
                                  f"{weights.max(initial=0):.3g}]", f"{h} values in (0, 1], one per harmonic")
-        self._weight = weights
+        self.step_weights = weights
         if np.any(self._needs_id) and not identification:
             raise ParameterError("groups", "needs_identification", "only with identification=True")
 
@@ -711,7 +711,7 @@ class MfxLmsCompensator(Compensator):
         if np.any(active & ~self._active):
             self.adapting = True  # a new group restarts the step-size law
         self._active = active
-        weight = active * (1.0 if self.algorithm == "rls" else self._weight)  # RLS: weights ignored
+        weight = active * (1.0 if self.algorithm == "rls" else self.step_weights)  # RLS: weights ignored
         self._mask = np.tile(weight, 2)
         self._psi_reg = self._psi * self._mask
         self._any_active, self._all_active = bool(active.any()), bool(np.all(weight == 1))

@@ -2,28 +2,15 @@
 
 Each uncertain plant (``plant_variation``: resonances within the preset's ±%) is
 a drive in its own process, run in lockstep over the socketcand link with a
-look-ahead of one revolution; the compensator uses the nominal model only. The
-floor of each plant is the same drive with its repeatable content off, same
-noise seed (so the same noise, revolution by revolution: the ratio to it is the
-excess the compensator leaves).
-
-Design (the designer's choices, ours; the paper's are lost with its eqs. 12-13):
-
-- ``V^h`` over the last ``v_h_revolutions = 8`` revolutions (papers/README.md says one:
-  a deviation for the lead to accept). One revolution's auxiliary-error power
-  scatters by about ±20 % around the floor's (its 3-sigma by ±10 %; the PES noise
-  is mostly below harmonic 20), so with one revolution the law froze at the first
-  quiet revolution with the residual still at 1.2x the floor (``V^d`` at 1.1x), or,
-  with ``V^d`` lowered, kept a noisy step (``V^d`` at 0.8x, ``band`` 3, 50 plants: the
-  worst plant within 1.15x the floor from revolution 49 and 35 after the switch,
-  against 27 and 22 with 8 revolutions).
-- ``V^d = (desired x floor 3-sigma / 3)^2`` with ``desired = 0.95``, and
-  ``rho = mu_ub / (band V^d)`` with ``band = 2``: ``mu = mu_ub`` above
-  ``V^ub = 3 V^d``, about 0.05 ``mu_ub`` at the floor, frozen below ``V^d``.
-- ``mu_ub`` = bound / 8 (the compensator's default), harmonics 1-80 from revolution 0
-  and 81-190 from revolution 7 (the paper's staging), per-harmonic step weights
-  :func:`~hil.algorithms.mfxlms.robust_step_weights` from the nominal model and the
-  preset's resonance uncertainty.
+look-ahead of one revolution. The compensator is the product's: plant 0 (nominal) is
+commissioned over the link (:mod:`hil.bench.product`) and
+:func:`hil.algorithms.design.design_mfxlms` designs from that model (harmonics above the
+baseline's noise, ``R`` measured, ``V^d`` from the estimated floor, step weights from the measured
+uncertainty, staging), as ``hil run --method mfxlms`` does; every plant then runs that one design
+(the paper's robustness experiment: a design from the nominal drive on drives that differ).
+``--model truth`` designs from the oracle model, and by default both designs run on the same plants.
+The floor of each plant is the same drive with its repeatable content off, same noise seed (so the
+same noise, revolution by revolution: the ratio to it is the excess the compensator leaves).
 
 Figures: ``revolutions_to_target`` is the first revolution from which the worst
 plant's 3-sigma stays within ``TARGET`` x the plants' mean floor of the same
@@ -34,7 +21,7 @@ the first from which ``theta`` of plant 0 stays within 10 % (norm) of its value
 before the switch; ``improvement_pct`` compares the last 10 revolutions before the
 switch (and the run's last 10) with the uncompensated drive.
 
-LMS and NLMS (``--compare``) run with the same ``mu_ub``, weights and staging (the
+LMS and NLMS (``--compare``) run with the design's ``mu_ub``, weights and staging (the
 same initial convergence rate) and no step-size law; RLS (eq. 20) with forgetting
 1 (with 0.999 it diverged at revolution 75 on plant 0: ``P`` winds up). ``--plot DIR``
 draws the paper's figures (:mod:`hil.bench.mfxlms_plots`).
@@ -46,15 +33,17 @@ import sys
 
 import numpy as np
 
-from firmware_sim.drive import EmulatedDrive, drive_info
+from firmware_sim.drive import EmulatedDrive
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
 from hil.algorithms.base import ZeroInjection
-from hil.algorithms.mfxlms import HarmonicGroup, MfxLmsCompensator, cost_per_sample, robust_step_weights
+from hil.algorithms.mfxlms import HarmonicGroup, MfxLmsCompensator, cost_per_sample
+from hil.algorithms.registry import build
 from hil.algorithms.stats import three_sigma_pct
 from hil.runtime.loop import LinkFault
 
-from .harness import lockstep_run
+from .harness import drive_process, lockstep_run
+from .product import bench_model
 
 TARGET = 1.15  # worst plant's 3-sigma over its floor (the issue's target)
 SETTLE = 30  # revolutions allowed to reach TARGET, from the start and from the profile switch
@@ -64,14 +53,6 @@ IDENTIFY_REVOLUTIONS = 7  # the paper's initialisation period before harmonics 8
 
 def _progress(msg: str) -> None:
     print(f"[bench mfxlms] {msg}", file=sys.stderr, flush=True)
-
-
-def _groups(harmonics: str) -> list[HarmonicGroup]:
-    """1-80 first, the rest 7 revolutions later (the paper's staged activation), within ``harmonics``."""
-    first, last = (int(x) for x in harmonics.split("-"))
-    if last <= 80 or first > 80:
-        return [HarmonicGroup(harmonics, 0)]
-    return [HarmonicGroup(f"{first}-80", 0), HarmonicGroup(f"81-{last}", 7)]
 
 
 def _first_settled(series: np.ndarray, limit: np.ndarray, start: int, end: int) -> int | None:
@@ -104,36 +85,61 @@ def _plant_phase(p, plants: int, harmonics: np.ndarray) -> np.ndarray:
 
 def bench_mfxlms(preset: str = "shahsavari2014", plants: int = 50, revolutions: int = 100,
                  harmonics: str | None = None, algorithm: str = "mfxlms", compare: tuple[str, ...] = (),
-                 seed: int = 1, desired: float = 0.95, band: float = 2.0, v_h_revolutions: int = 8, identify: int = 3,
-                 plot: str | None = None) -> dict:
+                 seed: int = 1, identify: int = 3, plot: str | None = None, model: str = "commission",
+                 oracle: bool = True, params: dict | None = None) -> dict:
     """Run the bench; returns the JSON-ready result (``plot``: a directory for the figures).
 
-    ``identify`` plants (0 .. identify-1) also run the secondary-path identification
-    alone for the paper's initialisation period (Fig. 8); 0 skips it.
+    The compensator is ``registry.build("mfxlms", ...)`` from the drive model ``model`` (``commission``:
+    plant 0 commissioned over the link in its own drive process, as ``hil run`` does; ``truth``: the
+    oracle model), ``params`` and ``harmonics`` overriding the design as an operator's parameters do.
+    With ``oracle`` (and ``model="commission"``) the same plants run the oracle's design too
+    (``oracle_final_pes_3sigma_pct``). ``identify`` plants (0 .. identify-1) also run the
+    secondary-path identification alone for the paper's initialisation period (Fig. 8); 0 skips it.
     """
+    result = _mfxlms_leg(preset, plants, revolutions, harmonics, algorithm, compare, seed, identify, plot,
+                         model, params)
+    if oracle and model == "commission":
+        _progress("the same plants with the design from the oracle model (--model truth)")
+        truth = _mfxlms_leg(preset, plants, revolutions, harmonics, algorithm, (), seed, 0, None, "truth", params)
+        for key in ("final_pes_3sigma_pct", "final_after_switch_pes_3sigma_pct", "worst_ratio_to_floor",
+                    "worst_ratio_to_floor_after_switch", "revolutions_to_target",
+                    "revolutions_to_target_after_switch"):
+            result[f"oracle_{key}"] = truth[key]
+        result["oracle_design"] = truth["design"]
+        # both legs run the same plants, seeds and revolutions: their PES compares directly
+        result["final_over_oracle"] = _r4(result["final_pes_3sigma_pct"] / truth["final_pes_3sigma_pct"])
+        result["within_3pct_of_oracle"] = bool(result["final_over_oracle"] <= 1.03)
+    return result
+
+
+def _mfxlms_leg(preset: str, plants: int, revolutions: int, harmonics: str | None, algorithm: str,
+                compare: tuple[str, ...], seed: int, identify: int, plot: str | None, source: str,
+                params: dict | None) -> dict:
     p = load_preset(preset)
     n = p.sectors
-    harmonics = harmonics or f"1-{min(190, n // 2)}"
-    nominal = DriveModel.from_preset(p)
+    nominal = DriveModel.from_preset(p)  # the oracle's plants, for the figures only (Fig. 8)
     switch = p.rro_switch_revolution if p.rro_switch is not None and p.rro_switch_revolution < revolutions else None
     floor_pes = _floors(p, plants, revolutions, seed)
     floor = np.array([[three_sigma_pct(r) for r in plant] for plant in floor_pes])  # plants x revolutions
     floor_3s = float(np.mean(floor[:, 2:]))
-    v_d = (desired * floor_3s / 100 / 3) ** 2
-    info = drive_info(p)
-    design = MfxLmsCompensator(info, n, nominal, harmonics=harmonics)
-    k = design.harmonics
-    weights = robust_step_weights(nominal, k, p.spin_hz, p.plant_variation_pct) if p.plant_variation_pct else None
-    mu_ub = design.mu_ub
-    rho = mu_ub / (band * v_d)
-    nlms_scale = MfxLmsCompensator(info, n, nominal, harmonics=harmonics, algorithm="nlms").step_scale
+    with drive_process(preset, "lockstep", seed=seed) as (_, url):
+        drive_model = bench_model(source, url, preset, seed, tag="bench mfxlms")
+    info = drive_model.info
+    overrides = dict(params or {})
+    if harmonics:
+        overrides.update(harmonics=harmonics, groups=[])  # the operator's harmonics, all from revolution 0
 
-    def make(alg: str):
-        kw = {"lms": {"mu_ub": mu_ub}, "nlms": {"mu_ub": mu_ub / nlms_scale}, "rls": {"forgetting": 1.0},
-              "mfxlms": {"mu_ub": mu_ub, "rho": rho, "v_d": v_d, "v_h_revolutions": v_h_revolutions}}[alg]
-        return lambda info_, la: MfxLmsCompensator(info_, la, nominal, harmonics=harmonics, groups=_groups(harmonics),
-                                                   algorithm=alg, step_weights=weights if alg != "rls" else None,
-                                                   **kw)
+    def build_with(alg: str, **kw):
+        return lambda info_, la: build("mfxlms", info_, la, {**overrides, "algorithm": alg, **kw}, drive_model)
+
+    design = build_with(algorithm)(info, n)
+    k, mu_ub = design.harmonics, design.mu_ub
+    nlms_scale = build_with("nlms")(info, n).step_scale
+    makers = {"mfxlms": build_with("mfxlms"), "lms": build_with("lms", mu_ub=mu_ub),
+              "nlms": build_with("nlms", mu_ub=mu_ub / nlms_scale),
+              "rls": build_with("rls", forgetting=1.0)}  # RLS takes no step weights
+    weights = design.step_weights
+    v_d, rho = design.v_d, design.rho
 
     def run(alg: str, plant: int, record: list | None) -> np.ndarray:
         def on_rev(rev, row, comp):
@@ -143,13 +149,13 @@ def bench_mfxlms(preset: str = "shahsavari2014", plants: int = 50, revolutions: 
                                "fault": it["fault"], "theta": comp.theta.copy(),
                                "pes_3sigma_pct": three_sigma_pct(row)})
 
-        return lockstep_run(preset, make(alg), revolutions, n, seed=seed, plant_index=plant, on_revolution=on_rev)
+        return lockstep_run(preset, makers[alg], revolutions, n, seed=seed, plant_index=plant, on_revolution=on_rev)
 
     base = lockstep_run(preset, lambda info_, la: ZeroInjection(info_, la), revolutions, n, seed=seed)
     base_3s = np.array([three_sigma_pct(r) for r in base])
     baseline = float(np.mean(base_3s[2:switch or revolutions]))
-    _progress(f"baseline {baseline:.2f} %, floor {floor_3s:.2f} % (V^d at {desired} x floor, band {band}, "
-              f"V^h over {v_h_revolutions} revolutions)")
+    _progress(f"baseline {baseline:.2f} %, floor {floor_3s:.2f} % (the model's {100 * drive_model.floor_3sigma:.2f} %;"
+              f" {k.size} harmonics, V^d {v_d:.3g} track^2, V^h over {design.v_h_revolutions} revolutions)")
     internals: list = []
     ours, pes0 = [], None
     for i in range(plants):
@@ -177,13 +183,14 @@ def bench_mfxlms(preset: str = "shahsavari2014", plants: int = 50, revolutions: 
                for r in range(min(revolutions, len(internals)))]
     result = {
         "method": "mfxlms", "algorithm": algorithm, "preset": preset, "plants": plants, "revolutions": revolutions,
-        "harmonics": harmonics, "baseline_pes_3sigma_pct": round(baseline, 4),
+        "harmonics": harmonics or "design", "baseline_pes_3sigma_pct": round(baseline, 4),
         "floor_pes_3sigma_pct": round(floor_3s, 4),
-        "design": {"v_d_track2": v_d, "v_ub_track2": mu_ub / rho + v_d, "mu_ub": mu_ub, "rho": rho,
-                   "desired": desired, "band": band, "v_h_revolutions": v_h_revolutions,
-                   "step_bound": design.step_bound,
+        "model": source, "model_floor_3sigma_pct": round(100 * drive_model.floor_3sigma, 4),
+        "design": {"harmonics": len(k), "harmonics_first_last": [int(k[0]), int(k[-1])],
+                   "v_d_track2": v_d, "v_ub_track2": mu_ub / rho + v_d, "mu_ub": mu_ub, "rho": rho,
+                   "v_h_revolutions": design.v_h_revolutions, "step_bound": design.step_bound,
                    "weights_below_1": 0 if weights is None else int(np.sum(weights < 1)),
-                   "weight_min": 1.0 if weights is None else round(float(weights.min()), 4)},
+                   "weight_min": 1.0 if weights is None else round(float(np.min(weights)), 4)},
         "final_pes_3sigma_pct": round(float(worst[end - 10:end].mean()), 4),
         "final_after_switch_pes_3sigma_pct": round(float(worst[-10:].mean()), 4) if switch is not None else None,
         "improvement_pct": round(100 * (1 - ours_a[:, end - 10:end].mean() / base_3s[end - 10:end].mean()), 2),
