@@ -7,7 +7,7 @@ import control
 import numpy as np
 import pytest
 
-from firmware_sim.drive import drive_info
+from firmware_sim.drive import EmulatedDrive, drive_info
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
 from hil.algorithms import registry
@@ -158,3 +158,49 @@ def test_excitation_amplitude_beyond_the_injection_limit_is_refused():
     info = drive_info(load_preset("graham2006"))
     with pytest.raises(ParameterError, match="amplitude"):
         Commissioning(info, info.sectors, amplitude=1.5)
+
+
+def drive_plan(preset: str, until: str, seed: int = 1) -> tuple[Commissioning, list[tuple[str, float]]]:
+    """Run a plan against an in-process emulated drive (look-ahead one revolution) until its stage is
+    ``until`` (or it finishes); returns the plan and (stage, peak of the step's excitation) per step."""
+    drive = EmulatedDrive(load_preset(preset), seed=seed)
+    info, n = drive.info, drive.info.sectors
+    plan = Commissioning(info, n)
+    pending: dict[int, float] = {}
+
+    def take(inj) -> None:
+        pending.update((inj.first_sample + j, float(v)) for j, v in enumerate(inj.values))
+
+    take(plan.step.prime(0))
+    steps, k = [(plan.stage, 0.0)], 0
+    while not plan.finished and plan.stage != until:
+        values = np.array([pending.pop(k + j, 0.0) for j in range(n)])
+        pes = drive.run(n, plan.step.channel, values)
+        why = plan.revolution(pes)
+        if why:
+            plan.abort(why)
+            break
+        take(plan.step.process(k, pes))
+        k += n
+        if plan.advance() and not plan.finished:
+            take(plan.step.prime(k))
+            steps.append((plan.stage, float(np.max(np.abs(getattr(plan.step, "excitation", np.zeros(1)))))))
+    return plan, steps
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset", ["untuned-b", "shahsavari2014"])
+def test_probes_grow_from_the_answer_and_keep_the_budget(preset):
+    # untuned-b: one DAC LSB already moves the PES (|R| ~ 330-460 track per DAC unit at the first
+    # harmonics); probes grown x8 blindly took the PES 3-sigma from 14.5 % to 63.8 % (budget 28.4 %).
+    # shahsavari2014: its RRO switches at revolution 50, inside the first baseline, which is recorded again
+    plan, steps = drive_plan(preset, "r_harmonics")
+    assert plan.error is None and plan.stage == "r_harmonics", (plan.error, steps)
+    probes = [peak for stage, peak in steps if stage == "probe_dac"]
+    lsb = plan.info.lsb(Channel.DAC)
+    assert probes[0] <= 2 * lsb  # the first probe: one LSB peak (rounding may add one)
+    assert all(b <= 8 * a + 2 * lsb for a, b in zip(probes, probes[1:], strict=False))  # at most x PROBE_GROWTH
+    limit = plan.budget.pes_3sigma_ratio * plan.baseline.pes_3sigma
+    assert plan.pes_3sigma_max <= limit
+    if preset == "shahsavari2014":
+        assert [stage for stage, _ in steps].count("baseline") == 2

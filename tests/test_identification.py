@@ -352,3 +352,18 @@ def test_frequency_response_round_trip_and_validation():
         FrequencyResponse([1], [1.0], N, FS, beta_lo=[-0.1])
     with pytest.raises(ParameterError, match="response"):
         FrequencyResponse.from_dict({"harmonics": [1]})
+
+
+def test_answer_sigma_is_the_excitations_pes_and_bounds_it_in_noise():
+    # noise off: (pes+ - pes-) / 2 is -S x (steady state after the settle revolutions), so the answer is the
+    # RMS of the circular response of the exact S to each multisine (an independent computation)
+    meas = measure(revolutions=2, excitations=2, amplitude=0.05)
+    power = np.mean([np.mean(circular_response(S_EXACT, x) ** 2) for x in meas.excitation])
+    assert meas.answer_sigma() == pytest.approx(np.sqrt(power), rel=1e-3)
+    # sensor noise 0.008 track: the noise left in a mean of 2 revolution pairs (each (a - b) / 2, variance
+    # sigma^2 / 2 per sample, PES noise through S near 1 at most harmonics) adds about sigma^2 / 4
+    noisy = measure(noise=0.008, revolutions=2, excitations=2, amplitude=0.05)
+    assert noisy.answer_sigma() > np.sqrt(power)
+    assert noisy.answer_sigma() == pytest.approx(np.sqrt(power + 0.008 ** 2 / 4), rel=0.15)
+    # an unfinished measurement has no answer yet
+    assert np.isnan(SensitivityMeasurement(drive_info(), LOOKAHEAD).answer_sigma())

@@ -56,6 +56,8 @@ LIMIT_FRACTION = 0.6
 #: standard error is then about 1 / sqrt(2 x 1024) = 2 % for white noise
 WINDOW_SAMPLES = 1024
 PROBES = 8
+#: shares of a channel's time taken by its sized stages: the first shaped pass, its refinement, the grid
+STAGE_SHARES = {"first": 0.2, "refine": 0.45, "grid": 0.35}
 #: baselines recorded again when the RRO changed within one, before commissioning gives up
 BASELINE_TRIES = 2
 
@@ -168,6 +170,7 @@ class Commissioning:
         self._order = [Channel.DAC, Channel.REF]
         self._result: DriveModelFile | None = None
         self._baseline_tries = 0
+        self._allotment: dict[Channel, float] = {}  # channel -> drive samples for its sized stages
         #: revolutions in the budget's 3-sigma window
         self.window = -(-WINDOW_SAMPLES // info.sectors)
         self._recent: list[np.ndarray] = []
@@ -254,18 +257,18 @@ class Commissioning:
                 self._next_probe(channel, step, measured)
                 return
             self._start(f"{key}_harmonics", self._sized(channel, measured, all_harmonics(self.info.sectors),
-                                                        self.info.sectors, LINE_ERROR))
+                                                        self.info.sectors, LINE_ERROR, "first"))
             return
         if self.stage.endswith("_harmonics") and not self.stage.startswith("refine"):
             first = step.result()  # shaped by the probe, whose high lines may have been lost in the noise
             self._start(f"refine_{key}_harmonics", self._sized(channel, first, all_harmonics(self.info.sectors),
-                                                               self.info.sectors, LINE_ERROR))
+                                                               self.info.sectors, LINE_ERROR, "refine"))
             return
         if self.stage.endswith("_harmonics"):
             self.responses[f"{key}_measured"] = step.result()
             grid = np.arange(1, GRID * self.info.sectors // 2 + 1)
             self._start(f"{key}_grid", self._sized(channel, step.result(), grid[grid % GRID != 0],
-                                                   GRID * self.info.sectors, GRID_LINE_ERROR))
+                                                   GRID * self.info.sectors, GRID_LINE_ERROR, "grid"))
             return
         self.responses[f"{key}_grid"] = step.result()
         rest = [c for c in self._order if f"{'s' if c is Channel.REF else 'r'}_grid" not in self.responses]
@@ -317,8 +320,17 @@ class Commissioning:
         strong = lines >= np.quantile(lines, 0.75)  # the lines that carry the answer must stand above the noise
         return sigma < 0.1 * self._target_sigma() or float(np.median(measured.relative_uncertainty[strong])) > 0.5
 
+    def _allotted(self, channel: Channel, stage: str) -> float:
+        """Drive samples the ``stage`` of ``channel`` may take: its share of the channel's equal part of
+        what was left of the budget's time when the channel's first sized stage began."""
+        if channel not in self._allotment:
+            left = self.budget.seconds * self.info.fs_hz - self.samples
+            waiting = sum(1 for c in self._order if f"{'s' if c is Channel.REF else 'r'}_grid" not in self.responses)
+            self._allotment[channel] = 0.95 * left / max(waiting, 1)
+        return self._allotment[channel] * STAGE_SHARES[stage]
+
     def _sized(self, channel: Channel, estimate: FrequencyResponse, harmonics: np.ndarray, period: int,
-               line_error: float) -> SensitivityMeasurement:
+               line_error: float, stage: str) -> SensitivityMeasurement:
         """A shaped multisine at the amplitude the budget allows, averaged long enough for ``line_error``."""
         f = harmonics * self.info.fs_hz / period
         mag = np.interp(f, estimate.freq_hz, np.abs(estimate.values))
@@ -342,15 +354,15 @@ class Commissioning:
         noise = self._line_noise(f, period)  # std of one period's DFT line of the PES noise, per line
         signal = np.abs(np.fft.rfft(pes * scale, axis=1))[:, harmonics].min(axis=0)
         pairs = int(np.ceil(np.max((noise / (np.sqrt(2) * signal * line_error)) ** 2)))
-        excitations = 4
+        excitations, settle = 4, 1
         revolutions = max(2, -(-pairs // excitations))
-        left = self.budget.seconds * self.info.fs_hz - self.samples
-        per_rev = 2 * excitations * period
-        revolutions = int(min(revolutions, max(2, (0.45 * left - 2 * excitations * period) // per_rev)))
+        # the schedule takes (2 excitations (settle + revolutions) + 1) periods
+        fit = (self._allotted(channel, stage) / period - 1 - 2 * excitations * settle) // (2 * excitations)
+        revolutions = int(min(revolutions, max(2, fit)))
         best = (np.inf, None)
         for _ in range(8):  # the wire's rounding changes the excitation: check the one that will be sent
             step = SensitivityMeasurement(self.info, self.lookahead, channel, harmonics, amplitude=scale * full,
-                                          revolutions=revolutions, settle=1, lines=lines, period=period,
+                                          revolutions=revolutions, settle=settle, lines=lines, period=period,
                                           excitations=excitations, seed=7)
             pes = excitation_response(estimate, step.excitation)
             over = max(float(np.std(pes, axis=1).max()) / self._target_sigma(), float(np.max(np.abs(pes))) / room)
