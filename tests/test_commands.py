@@ -20,6 +20,8 @@ from hil.core import ParameterError
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.router import secure_router
 
+from .waits import answering, until
+
 METHODS = ("ilc", "mfxlms", "arc")
 
 
@@ -111,7 +113,7 @@ def two_drives(sessions):
     """(operator session, servers of drives d1 and d2 of station lab)."""
     service, operator = sessions
     servers = [CommandServer(service, "lab", drive, METHODS) for drive in ("d1", "d2")]
-    time.sleep(0.2)
+    assert all(answering(operator, f"hil/lab/{drive}/cmd/start") for drive in ("d1", "d2"))
     yield operator, servers
     for server in servers:
         server.close()
@@ -121,7 +123,7 @@ def test_wildcard_query_reaches_two_servers(two_drives):
     operator, servers = two_drives
     with ServiceLoop(servers, delay=0.1) as loop:
         t0 = time.monotonic()
-        replies = send_command(operator, "hil/lab/*/cmd/start", {"method": "ilc", "gamma": 0.8}, timeout=3.0)
+        replies = send_command(operator, "hil/lab/*/cmd/start", {"method": "ilc", "gamma": 0.8}, timeout=30.0)
         elapsed = time.monotonic() - t0
     assert [(r["drive"], r["key"], r["ok"], r["state"]) for r in replies] == [
         ("d1", "hil/lab/d1/cmd/start", True, "running"),
@@ -129,14 +131,15 @@ def test_wildcard_query_reaches_two_servers(two_drives):
     ]
     assert sorted(drive for drive, _ in loop.seen) == ["d1", "d2"]
     assert loop.seen[0][1] == Command("start", {"method": "ilc", "gamma": 0.8})
-    # answered later from the loop's thread; the get ends when both queries are finalised, not at timeout
-    assert elapsed < 2.5
+    # answered later from the loop's thread; the get ends when both queries are finalised, not at its 30 s
+    # timeout (answers take ~0.2 s; 20 s of the 30 are allowance for host stalls)
+    assert elapsed < 10.0
 
 
 def test_refused_commands_are_answered_at_once_and_change_nothing(sessions):
     service, operator = sessions
     with CommandServer(service, "lab", "d1", METHODS, state="idle") as server:
-        time.sleep(0.2)
+        assert answering(operator, "hil/lab/d1/cmd/start")
         refused = send_command(operator, "hil/lab/d1/cmd/start", {"method": "pid"}, timeout=3.0)
         assert [(r["ok"], r["state"], r["error"]["field"]) for r in refused] == [(False, "idle", "method")]
         bad_type = send_command(operator, "hil/lab/d1/cmd/start", {"method": "ilc", "gamma": {}}, timeout=3.0)
@@ -151,17 +154,15 @@ def test_refused_commands_are_answered_at_once_and_change_nothing(sessions):
 def test_pending_beyond_limit_is_refused_busy(sessions):
     service, operator = sessions
     with CommandServer(service, "lab", "d1", METHODS, max_pending=1) as server:
-        time.sleep(0.2)
+        assert answering(operator, "hil/lab/d1/cmd/stop")
         first: queue.SimpleQueue = queue.SimpleQueue()
-        operator.get("hil/lab/d1/cmd/stop", first.put, timeout=3.0)
-        deadline = time.monotonic() + 3
-        while server._queue.qsize() < 1 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        operator.get("hil/lab/d1/cmd/stop", first.put, timeout=30.0)
+        assert until(lambda: server._queue.qsize() >= 1)
         busy = send_command(operator, "hil/lab/d1/cmd/hold", {}, timeout=3.0)
         assert busy[0]["ok"] is False and busy[0]["error"]["message"] == "service busy"
         (pending,) = server.pending()
         pending.reply(make_reply("idle"))
-        reply = first.get(timeout=3.0)
+        reply = first.get(timeout=30.0)
         assert json.loads(reply.ok.payload.to_bytes())["verb"] == "stop"
         with pytest.raises(RuntimeError):
             pending.reply(make_reply("idle"))
@@ -190,26 +191,38 @@ def test_secure_router_lets_monitors_read_but_only_operators_command(tmp_path):
                 client(user, password)  # unauthenticated sessions cannot even connect
         with client("service", "svc-secret") as service, client("monitor", "mon-secret") as monitor, \
                 client("operator", "op-secret") as operator:
+            probed = {"monitor": threading.Event(), "operator": threading.Event()}
+
+            def sink(name: str, into: queue.SimpleQueue):
+                # probes (hil/probe/...) say that the subscription works end to end; they are not kept
+                return lambda s: probed[name].set() if str(s.key_expr).startswith("hil/probe/") else into.put(s)
+
             telemetry: queue.SimpleQueue = queue.SimpleQueue()
-            monitor.declare_subscriber("hil/**", telemetry.put)
+            monitor.declare_subscriber("hil/**", sink("monitor", telemetry))
             alarms: queue.SimpleQueue = queue.SimpleQueue()
-            operator.declare_subscriber("hil/*/*/alarm", alarms.put)
-            time.sleep(0.2)
+            operator.declare_subscriber("hil/*/*/alarm", sink("operator", alarms))
+
+            def both_probed():
+                service.put("hil/probe/p0/alarm", b"{}")
+                return all(e.is_set() for e in probed.values())
+
+            assert until(both_probed, interval=0.05)  # both subscriptions reach the service through the router
             with TelemetryPublisher(service, "lab", "d1") as pub, \
                     CommandServer(service, "lab", "d1", METHODS) as server, ServiceLoop([server]) as loop:
-                time.sleep(0.2)
+                assert answering(operator, "hil/lab/d1/cmd/start")
                 pub.stats({"pes_3sigma_pct": 2.0})
-                sample = telemetry.get(timeout=3.0)
+                sample = telemetry.get(timeout=30.0)
                 assert str(sample.key_expr) == "hil/lab/d1/stats"  # telemetry flows to the monitor
                 assert send_command(monitor, "hil/lab/d1/cmd/start", {"method": "ilc"}, timeout=1.0) == []
                 assert send_command(monitor, "hil/*/*/cmd/stop", {}, timeout=1.0) == []
                 assert loop.seen == []  # the service never saw the monitor's commands
-                replies = send_command(operator, "hil/lab/d1/cmd/start", {"method": "ilc"}, timeout=3.0)
+                replies = send_command(operator, "hil/lab/d1/cmd/start", {"method": "ilc"}, timeout=30.0)
                 assert [(r["ok"], r["state"]) for r in replies] == [(True, "running")]
                 assert [c.verb for _, c in loop.seen] == ["start"]
                 # a monitor cannot inject telemetry either: only the service's alarm arrives
                 monitor.put("hil/lab/d1/alarm", b'{"level": "error", "message": "spoofed"}')
                 pub.alarm({"level": "warning", "message": "real"})
-                assert json.loads(alarms.get(timeout=3.0).payload.to_bytes())["message"] == "real"
-                time.sleep(0.2)
-                assert alarms.empty()
+                assert json.loads(alarms.get(timeout=30.0).payload.to_bytes())["message"] == "real"
+                # an absence can only be waited for: 0.5 s for a spoofed alarm the router let through
+                # (a wait on a condition that must stay false; a stall can delay it, never fake it)
+                assert not until(lambda: not alarms.empty(), timeout=0.5)

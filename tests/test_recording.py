@@ -5,16 +5,20 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from hil.bench.harness import readline
 from hil.bench.report import report_main
 from hil.core import Channel, DriveInfo
 from hil.runtime import recording
 from hil.runtime.recording import Recorder, load_run
+
+from .waits import until
 
 # graham2006 preset: 4200 rpm x 120 sectors = 8.4 kHz
 INFO = DriveInfo(preset="graham2006", fs_hz=8400.0, sectors=120, rpm=4200.0, track_pitch_m=2.032e-7,
@@ -102,12 +106,13 @@ time.sleep(60)
 """
 
 
+@pytest.mark.slow
 def test_recording_survives_a_crash(tmp_path):
     run = tmp_path / "crashed"
     proc = subprocess.Popen([sys.executable, "-c", _CRASH.format(info=INFO.to_dict()), str(run)],
                             stdout=subprocess.PIPE, text=True, cwd=Path(__file__).parents[1])
     try:
-        assert proc.stdout.readline().strip() == "ready"
+        assert readline(proc, timeout=120).strip() == "ready"  # bounded: a child that hangs fails the test
         time.sleep(0.02)
         os.kill(proc.pid, signal.SIGKILL)
     finally:
@@ -126,38 +131,51 @@ def test_recording_survives_a_crash(tmp_path):
 
 
 def test_caller_is_not_blocked_by_a_slow_disk(tmp_path, monkeypatch):
+    # the disk is stuck (the writer thread's first write blocks until the caller is done): a caller that
+    # waited for the writer would never finish its 100 calls; the writer's wait would time out and say so
     write = Recorder._write
+    disk_free, writing, timed_out = threading.Event(), threading.Event(), []
 
-    def slow_write(self, batch):
-        time.sleep(0.3)
+    def stuck_write(self, batch):
+        writing.set()
+        if not disk_free.wait(60):
+            timed_out.append(True)
         write(self, batch)
 
-    monkeypatch.setattr(Recorder, "_write", slow_write)
+    monkeypatch.setattr(Recorder, "_write", stuck_write)
     rec = Recorder(tmp_path / "slow", {}, INFO, flush_interval_s=0.05, max_pending_bytes=1 << 20)
     block = np.zeros(8192)  # 32 KiB per call: the 1 MiB buffer holds ~32 calls
-    worst = 0.0
-    for k in range(100):
-        t = time.perf_counter()
+    rec.pes(0, block)
+    assert until(writing.is_set)  # the writer thread is inside a (stuck) write
+    for k in range(1, 100):
         rec.pes(k * block.size, block)
-        worst = max(worst, time.perf_counter() - t)
+    calls_done_while_stuck = not timed_out and not disk_free.is_set()
+    disk_free.set()
     rec.close()
-    assert rec.dropped_blocks > 0
-    assert worst < 0.05  # each write of 0.3 s happens in the thread, never in the caller
+    assert calls_done_while_stuck  # all 100 calls returned while the disk was stuck
+    assert rec.dropped_blocks > 0  # the bounded buffer dropped instead of waiting
     got = load_run(tmp_path / "slow")
     assert got["pes"].size == (100 - rec.dropped_blocks) * block.size
     assert got["telemetry"][-1]["data"]["dropped_blocks"] == rec.dropped_blocks
 
 
-def test_one_second_of_data_is_flushed_without_waiting(tmp_path):
-    rec = Recorder(tmp_path / "flush", {}, INFO, flush_interval_s=1.0)
-    t0 = time.monotonic()
+def test_one_second_of_data_is_flushed_without_waiting(tmp_path, monkeypatch):
+    # the writer's flush interval never comes within the test (its timed wait is made a 10-minute one):
+    # only the data count can wake it, so the assert is on what was written, not on how soon
+    class NoTimer(threading.Condition):
+        def wait(self, timeout=None):
+            return super().wait(600.0)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(recording.threading, "Condition", NoTimer)
+        rec = Recorder(tmp_path / "flush", {}, INFO, flush_interval_s=1.0)
+    assert isinstance(rec._cond, NoTimer)
+    path = tmp_path / "flush" / "pes.f32"
     rec.pes(0, np.zeros(int(INFO.fs_hz) - 1))
-    time.sleep(0.1)
-    assert (tmp_path / "flush" / "pes.f32").stat().st_size == 0  # below one second: still pending
+    time.sleep(0.1)  # room for a writer woken too early to write (a stall only delays that, never fakes it)
+    assert path.stat().st_size == 0  # below one second of data: still pending
     rec.pes(int(INFO.fs_hz) - 1, np.zeros(1))
-    while (tmp_path / "flush" / "pes.f32").stat().st_size < 4 * INFO.fs_hz and time.monotonic() - t0 < 2:
-        time.sleep(0.005)
-    assert time.monotonic() - t0 < 0.6  # well before the 1 s interval: the data count woke the writer
+    assert until(lambda: path.stat().st_size >= 4 * INFO.fs_hz, timeout=60)  # one second: written at once
     rec.close()
 
 

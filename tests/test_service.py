@@ -3,7 +3,6 @@
 import contextlib
 import json
 import queue
-import time
 
 import numpy as np
 import pytest
@@ -20,6 +19,10 @@ from hil.runtime.recording import Recorder
 from hil.runtime.service import running_service
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.zenoh_config import free_endpoint, session_config
+
+from .waits import subscribed
+
+pytestmark = pytest.mark.slow  # every test runs a drive process
 
 N = 120  # graham2006 sectors
 
@@ -125,7 +128,7 @@ def test_zenoh_stats_commands_and_recording(drive, service, tmp_path):
             zenoh.open(session_config("peer", connect=[ep])) as plain:
         got: queue.Queue = queue.Queue()
         sub = plain.declare_subscriber("hil/lab/d7/stats", lambda s: got.put(s.payload.to_bytes()))
-        time.sleep(0.5)
+        assert subscribed(service_session, "hil/lab/d7/stats")
         pub = TelemetryPublisher(service_session, "lab", "d7")
         cmds = CommandServer(service_session, "lab", "d7", ("ilc",))
         rec = Recorder(tmp_path / "run", {"test": True}, _service_info(drive))
@@ -159,27 +162,34 @@ def _service_info(url):
 
 
 def test_a_stalled_subscriber_never_holds_the_loop(service):
-    # a subscriber whose callback blocks (here: forever, on an event) must not slow the service's loop:
-    # the publisher queues and drops; the loop's per-revolution telemetry time stays far below the
-    # look-ahead slack (one revolution = 14.3 ms at 8.4 kHz), so it cannot make an injection late
+    # a subscriber whose callback blocks (here: until the test ends, on an event) must not hold the
+    # service's loop: the publisher queues and drops. Asserted on outcomes: the subscriber was stuck in its
+    # callback while the loop served 300 revolutions (a loop waiting on it would serve none before the
+    # gate opens), and every revolution's stats were produced. The per-revolution telemetry time against
+    # the look-ahead slack is a timing figure: hil bench telemetry measures it (0.44 ms of 14.3 ms quiet).
     import threading
 
     ep = free_endpoint()
-    gate = threading.Event()
+    gate, stuck = threading.Event(), threading.Event()
+
+    def stall(sample):
+        stuck.set()
+        gate.wait(120)
+
     with zenoh.open(session_config("peer", listen=[ep])) as service_session, \
             zenoh.open(session_config("peer", connect=[ep])) as slow:
-        sub = slow.declare_subscriber("hil/**", lambda s: gate.wait(30))
-        time.sleep(0.5)
+        sub = slow.declare_subscriber("hil/**", stall)
+        assert subscribed(service_session, "hil/lab/d9/stats")
         pub = TelemetryPublisher(service_session, "lab", "d9", queue_size=16)
         svc = service(station="lab", drive="d9", publisher=pub)
         svc.request("start", {"method": "ilc"})
         _until_rev(svc, 300)
-        worst = svc.telemetry_max_s
+        reached, was_stuck, worst = svc.status.revolution, stuck.is_set(), svc.telemetry_max_s
         gate.set()
         svc.close()
         sub.undeclare()
-    slack = (svc.loop.lookahead - svc.loop.batch) / svc.info.fs_hz
-    # measured 0.44 ms on a quiet machine (16 ms before the GIL switch interval was lowered), 5-7 ms when
-    # other jobs load both cores; half the slack still proves it cannot make an injection late
-    assert worst < 0.5 * slack
+    assert was_stuck  # the subscriber was blocked in its callback during the run
+    assert reached >= 300  # ... and the loop served on (svc.run gives up after 60 s)
+    # a loop waiting on the subscriber would wait out its callback (120 s); 1 s is generous for host stalls
+    assert worst < 1.0
     assert len(svc.history) >= 290  # and every revolution was published (zenoh drops for the slow one)

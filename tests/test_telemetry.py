@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from hil.bench.harness import readline
 from hil.core import SCHEMA_VERSION, ParameterError
 from hil.telemetry import keys
 from hil.telemetry.publisher import TelemetryPublisher, to_json
@@ -28,6 +29,8 @@ from hil.telemetry.zenoh_config import (
     free_endpoint,
     session_config,
 )
+
+from .waits import subscribed
 
 
 def _json(config: zenoh.Config, key: str):
@@ -124,7 +127,7 @@ def test_plain_subscriber_receives_stats_state_and_pes(sessions):
     service, observer = sessions
     received: queue.SimpleQueue = queue.SimpleQueue()
     sub = observer.declare_subscriber("hil/**", received.put)  # no project code on this side
-    time.sleep(0.2)
+    assert subscribed(service, "hil/lab/d1/stats")  # the subscription reached the service's session
     with TelemetryPublisher(service, "lab", "d1") as pub:
         t0 = time.time()
         pub.state({"state": "running", "method": "ilc"})
@@ -283,6 +286,7 @@ print("done")
 """
 
 
+@pytest.mark.slow
 def test_stop_on_signals_never_deadlocks_in_stop_wait():
     # A handler calling stop.set() deadlocks when it runs inside stop.wait(): 5 of 300 `hil router` SIGTERMs
     # under load hung so, and this storm hangs the first or second time with such a handler.
@@ -291,6 +295,7 @@ def test_stop_on_signals_never_deadlocks_in_stop_wait():
     assert out.stdout.strip() == "done"
 
 
+@pytest.mark.slow
 def test_router_main_stops_on_sigterm():
     endpoint = free_endpoint()
     code = ("import faulthandler, signal; faulthandler.register(signal.SIGUSR1, all_threads=True); "
@@ -298,7 +303,7 @@ def test_router_main_stops_on_sigterm():
     with subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                           text=True) as proc:
         try:
-            assert "listening on" in proc.stdout.readline()  # blocks until the router is up
+            assert "listening on" in readline(proc, timeout=120)  # the router is up (bounded: never hangs)
             proc.send_signal(signal.SIGTERM)
             try:
                 assert proc.wait(timeout=10) == 0

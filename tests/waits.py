@@ -1,0 +1,44 @@
+"""Waits on a condition with a timeout, instead of fixed sleeps (zenoh declarations, child processes).
+
+Each returns whether the condition held; callers assert it, so a wait that times out fails its test with
+a message instead of a later, stranger assert.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import zenoh
+
+#: seconds before a wait gives up: far above the ~10 ms zenoh takes on loopback, and above the 100+ ms
+#: host stalls of this shared machine
+TIMEOUT_S = 20.0
+
+
+def until(predicate: Callable[[], object], timeout: float = TIMEOUT_S, interval: float = 0.01) -> bool:
+    """Poll ``predicate`` until it is true or ``timeout`` s passed; its last value, as a bool."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval)
+    return bool(predicate())
+
+
+def subscribed(session: zenoh.Session, key_expr: str, timeout: float = TIMEOUT_S) -> bool:
+    """Some subscriber matches a put on ``key_expr`` from ``session`` (its declaration has propagated)."""
+    publisher = session.declare_publisher(key_expr)
+    try:
+        return until(lambda: publisher.matching_status.matching, timeout)
+    finally:
+        publisher.undeclare()
+
+
+def answering(session: zenoh.Session, key_expr: str, timeout: float = TIMEOUT_S) -> bool:
+    """Some queryable matches a query on ``key_expr`` from ``session`` (its declaration has propagated)."""
+    querier = session.declare_querier(key_expr)
+    try:
+        return until(lambda: querier.matching_status.matching, timeout)
+    finally:
+        querier.undeclare()
