@@ -401,7 +401,8 @@ class Commissioning:
                 raise CommissioningError(f"measured {name} too uncertain: median relative uncertainty {u:.1%} "
                                          f"(trusted up to {MAX_UNCERTAINTY:.0%})")
         b = self.baseline
-        lines = tuple(PeriodicLine(float(ln.freq_hz), float(ln.period_samples), float(ln.amplitude_track))
+        lines = tuple(PeriodicLine(float(ln.freq_hz), float(ln.period_samples), float(ln.amplitude_track),
+                                   ln.harmonic_of)
                       for ln in detect_lines(self._baseline_pes.ravel(), self.info.sectors, fs))
         return DriveModelFile(
             info=self.info, rro=b.rro, baseline_pes_3sigma=b.pes_3sigma, floor_3sigma=b.floor_3sigma,

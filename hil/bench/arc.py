@@ -1,8 +1,14 @@
 """``hil bench arc``: multiple-period adaptive-repetitive control (Pérez-Arancibia, Tsao, Gibson) over the link.
 
 Lockstep runs of the drive in its own process with the feedback compensator
-answering ``L`` samples ahead (``L`` is in the plant it is designed for). The
-table has the structure of the paper's Table I: rows no_q / qrrls_N / lms_N,
+answering ``L`` samples ahead (``L`` is in the plant it is designed for). First the product:
+the drive is commissioned over the link (:mod:`hil.bench.product`) and
+:func:`hil.algorithms.design.design_arc` designs from that model as ``hil run --method arc`` does
+(periods from the detected lines, ``K_o`` from the fitted ``R``, ``Q`` by inverse QR-RLS, margins
+checked on the model and its uncertainty before it engages); ``oracle`` runs the same design from the
+oracle model. Each reports its final PES 3-sigma and the margins on the fitted model and on the
+drive's true plant (with ``Q`` as adapted). The paper's comparison follows on demand, on the
+commissioned model: ``rows`` gives the structure of the paper's Table I: rows no_q / qrrls_N / lms_N,
 columns one (120 Hz), two (70, 120 Hz) and three (70, 120, 407 Hz) periods;
 ``locations`` repeats the three-period comparison over six RRO profiles /
 seeds like its Table II. Every cell is the PES 3-sigma [% of track] over the
@@ -36,11 +42,16 @@ from firmware_sim.model import DriveModel
 from firmware_sim.preset import Preset, load_preset
 from hil.algorithms.arc import ArcCompensator, wiener_q
 from hil.algorithms.base import ZeroInjection
+from hil.algorithms.design import MARGIN_FLOOR
+from hil.algorithms.registry import build
 from hil.algorithms.repetitive import loop_margins, margin_grid, minimum_variance_floor, plant_from_model
 from hil.algorithms.stats import pes_stats
+from hil.core import ParameterError
 from hil.runtime.loop import LinkFault
 
 from .harness import drive_process, lockstep_run, serve_tail
+from .product import bench_model
+from .truth import truth_model
 
 PERIODS = {"one_period": (78,), "two_period": (78, 134), "three_period": (78, 134, 23)}
 PAPER = {"margin_weight": 0.0}  # eq. (28) alone
@@ -152,26 +163,34 @@ def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_p
 
 
 def bench_arc(preset: str = "perez2008", seconds: float = 10.0, lookahead: int = 5, seed: int = 1,
-              rows: tuple[str, ...] = tuple(ROWS), locations: int = 6, tail_revolutions: int = 600,
+              rows: tuple[str, ...] = (), locations: int = 0, tail_revolutions: int = 600,
               plot: str | None = None, realtime_seconds: float = 20.0, realtime_lookahead: int = 80,
-              rt_priority: int = 0) -> dict:
-    """The Table I / Table II comparison; ``seconds`` of drive time per cell (see module doc).
+              rt_priority: int = 0, model: str = "commission", oracle: bool = True,
+              params: dict | None = None) -> dict:
+    """The product's design from the commissioned model (and the oracle's), then optionally the paper's
+    Table I (``rows``) / Table II (``locations``) on the same model; ``seconds`` of drive time per run.
 
-    ``realtime_seconds`` > 0 adds the real-time run at ``realtime_lookahead``; ``plot`` a
-    directory for the paper's Fig. 7-9 (PNG).
+    ``realtime_seconds`` > 0 adds the real-time run of the product's design at ``realtime_lookahead``;
+    ``plot`` a directory for the paper's Fig. 7-9 (PNG).
     """
     p = load_preset(preset)
     n = p.sectors
     revs = max(int(seconds * p.spin_hz), tail_revolutions + 1)
     tail = min(tail_revolutions, revs // 2)
-    model = DriveModel.from_preset(p)
+    true_model = DriveModel.from_preset(p)  # the drive's truth: scoring (margins, theory) only
     info = EmulatedDrive(p).info
     unknown = [r for r in rows if r not in ROWS]
     if unknown:
         raise ValueError(f"unknown rows {unknown}: {', '.join(ROWS)}")
+    with drive_process(preset, "lockstep", seed=seed) as (_, url):
+        drive_model = bench_model(model, url, preset, seed, tag="bench arc")
 
     def arc(periods, adapt="none", n_q=1, **extra):
-        return lambda i, la: ArcCompensator(i, la, model, periods=periods, adapt=adapt, n_q=max(n_q, 1), **extra)
+        return lambda i, la: ArcCompensator(i, la, drive_model, periods=periods, adapt=adapt, n_q=max(n_q, 1),
+                                            **extra)
+
+    def product(source_model, **overrides):
+        return lambda i, la: build("arc", i, la, {**(params or {}), **overrides}, source_model)
 
     def run(make, s=seed, rro_seed=None):
         t0 = time.perf_counter()
@@ -188,16 +207,48 @@ def bench_arc(preset: str = "perez2008", seconds: float = 10.0, lookahead: int =
     base, _, _ = run(lambda i, la: ZeroInjection(i, la))
     floor_drive = EmulatedDrive(p, seed=seed, repeatable=False, periodic=False)
     floor = floor_drive.run(revs * n).reshape(-1, n)
-    result = {"method": "arc", "preset": preset, "lookahead_samples": lookahead, "seconds_per_cell": seconds,
-              "tail_revolutions": tail, "baseline_pes_3sigma_pct": _three_sigma(base, tail),
-              "floor_pes_3sigma_pct": _three_sigma(floor, tail)}
+    result = {"method": "arc", "preset": preset, "model": model, "lookahead_samples": lookahead,
+              "seconds_per_cell": seconds, "tail_revolutions": tail,
+              "baseline_pes_3sigma_pct": _three_sigma(base, tail), "floor_pes_3sigma_pct": _three_sigma(floor, tail)}
     _progress(f"baseline {result['baseline_pes_3sigma_pct']} %, floor {result['floor_pes_3sigma_pct']} %")
+    legs = {"product": drive_model}
+    if oracle and model == "commission":
+        legs["oracle"] = truth_model(preset, seed=seed)
+    for leg, leg_model in legs.items():
+        try:
+            out, comp, wall = run(product(leg_model))
+        except ParameterError as exc:  # the design refused (its margins say why)
+            result[leg] = {"refused": str(exc)}
+            _progress(f"{leg}: design refused: {exc}")
+            continue
+        final = _three_sigma(out, tail)
+        result[leg] = {"periods": [int(x) for x in comp.design.periods], "adapt": comp.adapt, "n_q": comp.n_q,
+                       "final_pes_3sigma_pct": final,
+                       "improvement_pct": round(100 * (1 - final / result["baseline_pes_3sigma_pct"]), 2),
+                       "margins_model": {k: round(float(v), 3) for k, v in comp.margins.items()},
+                       "margins_true": _margins(comp.design, true_model),
+                       "margins_true_with_q": _margins(comp.design, true_model, comp)}
+        m = result[leg]["margins_true_with_q"]
+        result[leg]["margin_floor_met_on_true_plant"] = bool(
+            abs(m["gain_margin_db"]) > MARGIN_FLOOR[0] and abs(m["phase_margin_deg"]) > MARGIN_FLOOR[1])
+        _progress(f"{leg}: {result[leg]} ({wall:.0f} s)")
+    if "final_pes_3sigma_pct" in result.get("product", {}):
+        result["final_pes_3sigma_pct"] = result["product"]["final_pes_3sigma_pct"]
+        result["improvement_pct_product"] = result["product"]["improvement_pct"]
+    if "final_pes_3sigma_pct" in result.get("oracle", {}):
+        result["oracle_final_pes_3sigma_pct"] = result["oracle"]["final_pes_3sigma_pct"]
+        if "final_pes_3sigma_pct" in result:  # same drive, seed and revolutions: directly comparable
+            result["final_over_oracle"] = round(result["final_pes_3sigma_pct"]
+                                                / result["oracle_final_pes_3sigma_pct"], 4)
+            result["within_3pct_of_oracle"] = bool(result["final_over_oracle"] <= 1.03)
+    if not rows and not locations and not realtime_seconds:
+        return result
     designs = {col: arc(periods)(info, lookahead).design for col, periods in PERIODS.items()}
     result["design"] = {col: {"periods": list(d.periods), "multiples": list(d.multiples),
                               "q_half_spans": [s.q.size // 2 for s in d.stages],
                               "weight_half_spans": [s.w.size // 2 for s in d.stages]} for col, d in designs.items()}
-    result["margins"] = {col: _margins(d, model) for col, d in designs.items()}
-    result["theory"] = _theory(p, model, designs, lookahead)
+    result["margins"] = {col: _margins(d, true_model) for col, d in designs.items()}
+    result["theory"] = _theory(p, true_model, designs, lookahead)
     _progress(f"theory {result['theory']}")
     table: dict[str, dict[str, float]] = {}
     adapted: dict[str, dict[str, dict]] = {}
@@ -209,22 +260,21 @@ def bench_arc(preset: str = "perez2008", seconds: float = 10.0, lookahead: int =
             out, comp, wall = run(arc(periods, adapt, n_q, **extra))
             table[row][col] = _three_sigma(out, tail)
             if adapt != "none":
-                adapted.setdefault(row, {})[col] = {**_margins(comp.design, model, comp),
+                adapted.setdefault(row, {})[col] = {**_margins(comp.design, true_model, comp),
                                                     "q_norm": round(float(np.linalg.norm(comp.theta)), 5)}
             if col == "three_period" and row in ("no_q", "qrrls_64"):
                 traces["repetitive" if row == "no_q" else "adaptive_repetitive"] = out[-tail:]
             _progress(f"{row:15s} {col:13s} {table[row][col]:6.3f} %  ({wall:.0f} s)"
                       + (f" margins with Q {adapted[row][col]}" if adapt != "none" else ""))
-    result["table"] = table
-    result["margins_adapted"] = adapted
-    all_margins = list(result["margins"].values()) + [m for r in adapted.values() for m in r.values()]
-    result["gain_margin_db"] = min(abs(m["gain_margin_db"]) for m in result["margins"].values())
-    result["phase_margin_deg"] = min(abs(m["phase_margin_deg"]) for m in result["margins"].values())
-    result["phase_margin_deg_with_q"] = min(abs(m["phase_margin_deg"]) for m in all_margins)
-    b = result["baseline_pes_3sigma_pct"]
-    result["improvement_pct"] = {r: round(100 * (1 - table[r]["three_period"] / b), 2) for r in table}
-    if "qrrls_64" in table:
-        result["final_pes_3sigma_pct"] = table["qrrls_64"]["three_period"]
+    if table:
+        result["table"] = table
+        result["margins_adapted"] = adapted
+        all_margins = list(result["margins"].values()) + [m for r in adapted.values() for m in r.values()]
+        result["gain_margin_db"] = min(abs(m["gain_margin_db"]) for m in result["margins"].values())
+        result["phase_margin_deg"] = min(abs(m["phase_margin_deg"]) for m in result["margins"].values())
+        result["phase_margin_deg_with_q"] = min(abs(m["phase_margin_deg"]) for m in all_margins)
+        b = result["baseline_pes_3sigma_pct"]
+        result["improvement_pct"] = {r: round(100 * (1 - table[r]["three_period"] / b), 2) for r in table}
     locs = []
     three = PERIODS["three_period"]
     for i in range(locations):  # two heads (noise seeds) x three tracks (RRO profiles)
@@ -240,13 +290,14 @@ def bench_arc(preset: str = "perez2008", seconds: float = 10.0, lookahead: int =
     if realtime_seconds > 0:
         _progress(f"real time: {realtime_seconds:.0f} s, look-ahead {realtime_lookahead}")
         try:
-            rt = _realtime(preset, arc(three, **REALTIME), realtime_seconds, realtime_lookahead, seed, rt_priority)
+            rt = _realtime(preset, product(drive_model, **REALTIME), realtime_seconds, realtime_lookahead, seed,
+                           rt_priority)
         except (LinkFault, RuntimeError) as exc:  # e.g. the drive's watchdog: the answers came too late
             rt = {"lookahead_samples": realtime_lookahead, "error": str(exc)}
         else:
             comp = rt.pop("compensator")
-            rt["margins"] = _margins(comp.design, model)
-            rt["margins_with_q"] = _margins(comp.design, model, comp)
+            rt["margins"] = _margins(comp.design, true_model)
+            rt["margins_with_q"] = _margins(comp.design, true_model, comp)
         result["realtime"] = rt
         _progress(f"real time {rt}")
     if plot:

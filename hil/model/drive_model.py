@@ -47,6 +47,7 @@ class PeriodicLine:
     freq_hz: float
     period_samples: float  # fs / freq, not necessarily an integer
     amplitude_track: float  # peak amplitude at the PES
+    harmonic_of: int | None = None  # index of the line this one is an integer multiple of
 
 
 @dataclass(eq=False)
