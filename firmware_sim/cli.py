@@ -12,14 +12,16 @@ import dataclasses
 import json
 import sys
 import warnings
+from typing import TYPE_CHECKING
 from urllib.parse import urlparse
 
 import numpy as np
 
-from .drive import EmulatedDrive
-from .node import DriveNode
-from .ports import BusPort, Port, SocketcandServer
 from .preset import PresetError, known_presets, load_preset
+
+if TYPE_CHECKING:
+    from .drive import EmulatedDrive
+    from .ports import Port
 
 
 def describe(drive: EmulatedDrive) -> dict:
@@ -67,6 +69,8 @@ class UsageError(ValueError):
 
 def open_port(link: str) -> Port:
     """``socketcand://HOST:PORT`` (this process serves it) or ``socketcan://CHANNEL``."""
+    from .ports import BusPort, SocketcandServer
+
     url = urlparse(link)
     if url.scheme == "socketcand":
         try:
@@ -106,8 +110,8 @@ def _load(name: str):
     try:
         return load_preset(name)
     except PresetError as exc:
-        raise UsageError("--preset", name, f"a shipped preset ({', '.join(known_presets())}) or a path to a "
-                         "preset .toml file", str(exc)) from None
+        raise UsageError("--preset", name, "a shipped preset name (see --help) or a path to a preset .toml file",
+                         str(exc)) from None
     except OSError as exc:  # a directory named *.toml, no permission, ...
         raise UsageError("--preset", name, "a readable preset .toml file", exc.strerror or str(exc)) from None
 
@@ -138,6 +142,11 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         print(f"firmware-sim: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # stdout closed early (| head): stop quietly
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -151,6 +160,8 @@ def _run(args: argparse.Namespace) -> int:
     preset = _load(args.preset)
     if args.rro_seed is not None:
         preset = dataclasses.replace(preset, rro=dataclasses.replace(preset.rro, seed=args.rro_seed))
+    from .drive import EmulatedDrive  # the model (scipy, numba): after the arguments are checked
+
     try:
         drive = EmulatedDrive(preset, seed=args.seed, plant_index=args.plant_index, repeatable=not args.no_rro)
     except PresetError as exc:
@@ -166,6 +177,9 @@ def _run(args: argparse.Namespace) -> int:
             for k, v in d.items():
                 print(f"{k:32s} {v}")
         return 0
+    from .node import DriveNode
+    from .ports import SocketcandServer
+
     port = open_port(args.link)
     node = DriveNode(drive, port, mode=args.mode, policy=args.policy, watchdog_s=args.watchdog)
     drive.run(0)  # compile the servo loop before announcing readiness

@@ -90,35 +90,70 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
-def _parser() -> argparse.ArgumentParser:
-    from hil.bench.demo import add_demo_args, demo_main
-    from hil.commands.client import add_ctl_args, ctl_main
-    from hil.runtime.app import add_commission_args, add_run_args, commission_main, run_main
-    from hil.telemetry.monitor import add_monitor_args, monitor_main
-    from hil.telemetry.router import add_router_args, router_main
-
+def _parser(cmd: str | None = None) -> argparse.ArgumentParser:
+    """The command line; ``cmd`` given: only that subcommand's options are built (and its modules imported:
+    ``hil run`` needs the algorithms, ``hil monitor`` does not), else all of them."""
     ap = argparse.ArgumentParser(prog="hil", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
-    add_demo_args(sub.add_parser("demo", help="drive + router + service with ILC, one command")).set_defaults(
-        func=demo_main)
-    add_run_args(sub.add_parser("run", help="the compensator service")).set_defaults(func=run_main)
-    add_commission_args(sub.add_parser("commission", help="measure the drive and write its model file")).set_defaults(
-        func=commission_main)
-    add_ctl_args(sub.add_parser("ctl", help="send an operator command to drives")).set_defaults(func=ctl_main)
-    add_monitor_args(sub.add_parser("monitor", help="live dashboard of every drive seen")).set_defaults(
-        func=monitor_main)
-    add_router_args(sub.add_parser("router", help="run a Zenoh router (loopback by default)")).set_defaults(
-        func=router_main)
-    rep = sub.add_parser("report", help="figures of a recorded run")
-    rep.add_argument("run")
-    rep.add_argument("--out", required=True)
-    rep.set_defaults(func=_report)
-    bus = sub.add_parser("busload", help="bus-load budget per preset")
-    bus.add_argument("--json", action="store_true")
-    bus.set_defaults(func=_busload)
 
-    bsub = sub.add_parser("bench", help="benchmarks: commands that print figures").add_subparsers(
-        dest="bench", required=True)
+    def command(name: str, help: str, build) -> None:
+        parser = sub.add_parser(name, help=help)
+        if cmd is None or cmd == name:
+            build(parser)
+
+    def demo(p):
+        from hil.bench.demo import add_demo_args, demo_main
+
+        add_demo_args(p).set_defaults(func=demo_main)
+
+    def run(p):
+        from hil.runtime.app import add_run_args, run_main
+
+        add_run_args(p).set_defaults(func=run_main)
+
+    def commission(p):
+        from hil.runtime.app import add_commission_args, commission_main
+
+        add_commission_args(p).set_defaults(func=commission_main)
+
+    def ctl(p):
+        from hil.commands.client import add_ctl_args, ctl_main
+
+        add_ctl_args(p).set_defaults(func=ctl_main)
+
+    def monitor(p):
+        from hil.telemetry.monitor import add_monitor_args, monitor_main
+
+        add_monitor_args(p).set_defaults(func=monitor_main)
+
+    def router(p):
+        from hil.telemetry.router import add_router_args, router_main
+
+        add_router_args(p).set_defaults(func=router_main)
+
+    def report(p):
+        p.add_argument("run")
+        p.add_argument("--out", required=True)
+        p.set_defaults(func=_report)
+
+    def busload(p):
+        p.add_argument("--json", action="store_true")
+        p.set_defaults(func=_busload)
+
+    command("demo", "drive + router + service with ILC, one command", demo)
+    command("run", "the compensator service", run)
+    command("commission", "measure the drive and write its model file", commission)
+    command("ctl", "send an operator command to drives", ctl)
+    command("monitor", "live dashboard of every drive seen", monitor)
+    command("router", "run a Zenoh router (loopback by default)", router)
+    command("report", "figures of a recorded run", report)
+    command("busload", "bus-load budget per preset", busload)
+    command("bench", "benchmarks: commands that print figures", _bench_parsers)
+    return ap
+
+
+def _bench_parsers(parser: argparse.ArgumentParser) -> None:
+    bsub = parser.add_subparsers(dest="bench", required=True)
     bl = bsub.add_parser("link", help="lockstep speed, real-time on-time fraction, bus load")
     bl.add_argument("--preset", default="graham2006")
     bl.add_argument("--seconds", type=float, default=60.0, help="real-time run length")
@@ -175,7 +210,6 @@ def _parser() -> argparse.ArgumentParser:
     bc.set_defaults(func=commission_main)
     for b in (bl, bi, ba, bm, bt, bf, bc):
         b.add_argument("--json", action="store_true", help="print one JSON object")
-    return ap
 
 
 class UsageError(Exception):
@@ -348,6 +382,20 @@ def _check_run(args: argparse.Namespace) -> None:
     _check_router(args)
 
 
+def _check_ctl(args: argparse.Namespace) -> None:
+    """``hil ctl``'s parameters, checked before any session is opened (as ``ctl_main`` does after)."""
+    from hil.commands.client import parse_assignments
+    from hil.commands.protocol import CommandError, parse_command
+
+    params = _json_object(args.params) if args.params else {}
+    try:
+        params.update(parse_assignments(args.assignments))
+        parse_command(args.verb, json.dumps(params), methods=None)
+    except CommandError as exc:
+        raise UsageError(exc.field, " ".join(args.assignments) or args.params or "", exc.allowed,
+                         exc.message) from None
+
+
 def _check(args: argparse.Namespace) -> None:
     """Validate what the command was given before it opens anything; raises :class:`UsageError`."""
     _check_numbers(args)
@@ -388,6 +436,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # stdout closed early (hil busload | head): stop quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
     except Exception as exc:  # noqa: BLE001 - one line instead of a traceback; HIL_DEBUG=1 for it
         if os.environ.get("HIL_DEBUG"):
             raise
@@ -424,9 +475,10 @@ def _main(argv: list[str]) -> int:
 
         args = cli_args(argv[1:], "hil ctl", add_ctl_args)
         _check_numbers(args)
+        _check_ctl(args)
         _check_router(args)
         return ctl_main(args)
-    args = _parser().parse_args(argv)
+    args = _parser(argv[0] if argv else None).parse_args(argv)
     _check(args)
     return args.func(args)
 

@@ -66,6 +66,7 @@ def test_exact_sensitivity_matches_closed_loop_state_space(graham):
     assert np.allclose(r, m.plant_response(f) * m.sensitivity(f), rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_truth_cli_matches_the_model(graham):
     import json
     import subprocess

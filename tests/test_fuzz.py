@@ -63,6 +63,7 @@ def service(tmp_path_factory):
 
 
 @pytest.mark.parametrize("state", ["idle", "learning"])
+@pytest.mark.slow
 def test_service_request_always_answers_and_a_refusal_changes_nothing(service, state):
     if state == "learning":
         comp = faults.learning_ilc(service)

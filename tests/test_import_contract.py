@@ -10,6 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_import_contracts_hold():
     exe = shutil.which("lint-imports")
     if exe is None:
@@ -20,6 +21,7 @@ def test_import_contracts_hold():
     assert "broken" in run.stdout and " 0 broken" in run.stdout, run.stdout[-2000:]
 
 
+@pytest.mark.slow
 def test_compensator_modules_import_without_the_emulator():
     """An independent check of the first contract: import hil's product packages with firmware_sim hidden."""
     code = ("import sys, importlib, pkgutil; sys.modules['firmware_sim'] = None\n"

@@ -8,7 +8,7 @@ import pytest
 
 from firmware_sim.drive import EmulatedDrive
 from hil.algorithms.base import Compensator, Injection, ZeroInjection
-from hil.bench.harness import drive_process
+from hil.bench.harness import drive_process, readline
 from hil.core import Channel
 from hil.protocol import codec
 from hil.protocol.link import Link, bus_config
@@ -23,6 +23,7 @@ def _run(loop, comp, samples):
     return got
 
 
+@pytest.mark.slow
 def test_lockstep_1000_revolutions_zero_lost_and_same_pes_as_in_process(graham):
     n = graham.sectors
     with drive_process("graham2006", seed=5) as (_, url):
@@ -53,6 +54,7 @@ class _Square(Compensator):
         pass
 
 
+@pytest.mark.slow
 def test_out_of_range_injection_never_reaches_the_drive_and_is_counted():
     with drive_process("graham2006", seed=1) as (_, url):
         with Link.open(url) as link:
@@ -62,6 +64,7 @@ def test_out_of_range_injection_never_reaches_the_drive_and_is_counted():
     assert loop.counters.drive_status.get("drive_clamped", 0) == 0  # the drive never saw it
 
 
+@pytest.mark.slow
 def test_malformed_frames_are_counted_and_rejected_by_the_drive():
     with drive_process("graham2006", seed=1) as (proc, url):
         host, port = url.split("//")[1].split(":")
@@ -108,6 +111,7 @@ def _has_vcan() -> bool:
 @pytest.mark.vcan
 @pytest.mark.skipif(not _has_vcan(), reason="no SocketCAN vcan0 here (kernel without CONFIG_CAN; "
                                             "tools/vcan-up.sh brings it up where the kernel allows)")
+@pytest.mark.slow
 def test_lockstep_over_vcan(graham):
     import subprocess
     import sys
@@ -115,7 +119,7 @@ def test_lockstep_over_vcan(graham):
     proc = subprocess.Popen([sys.executable, "-m", "firmware_sim.cli", "--preset", "graham2006",
                              "--link", "socketcan://vcan0", "--seconds", "60"], stdout=subprocess.PIPE, text=True)
     try:
-        proc.stdout.readline()
+        readline(proc, timeout=120)
         with Link.open("socketcan://vcan0") as link:
             loop = CompensatorLoop(link, lookahead=120)
             got = _run(loop, ZeroInjection(loop.info, loop.lookahead), 100 * 120)

@@ -100,6 +100,7 @@ def test_unknown_preset_lists_known_ones():
 
 
 @pytest.mark.parametrize("name", ["graham2006", "untuned-a", "untuned-b", "untuned-c"])
+@pytest.mark.slow
 def test_describe_json_cli(name):
     out = subprocess.run([sys.executable, "-m", "firmware_sim.cli", "--preset", name, "--describe",
                           "--json"], capture_output=True, text=True, check=True).stdout

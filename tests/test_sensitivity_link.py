@@ -3,6 +3,7 @@
 import tomllib
 
 import numpy as np
+import pytest
 
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import PRESET_DIR, load_preset
@@ -23,6 +24,7 @@ def _quiet_preset(tmp_path):
     return path
 
 
+@pytest.mark.slow
 def test_multisine_through_the_link_matches_exact_s(tmp_path):
     # Noise off, the error is the drive's own quantisation: 12-bit PES and, dominant below 1 kHz, the
     # 14-bit DAC through R = G S. Undithered it repeats every revolution and does not average: one

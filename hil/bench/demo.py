@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
+import select
+import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
-
-from .summary import iteration_table
 
 DEMO_ROUTER = "tcp/127.0.0.1:7447"
 
@@ -27,66 +26,162 @@ def add_demo_args(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return ap
 
 
-def _spawn(cmd: list[str]) -> subprocess.Popen:
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                            env={**os.environ, "PYTHONWARNINGS": "ignore"})
+class _Proc:
+    """A process the demo started: its name, and its stderr kept in a file to say why it died."""
+
+    def __init__(self, name: str, cmd: list[str], workdir: str, stdout=subprocess.PIPE, stderr: bool = True):
+        self.name = name
+        self.err_path = Path(workdir) / f"{name.replace(' ', '_')}.err"
+        self._err = open(self.err_path, "w") if stderr else None  # noqa: SIM115 - closed in close()
+        self.popen = subprocess.Popen(cmd, stdout=stdout, stderr=self._err, text=True,
+                                      env={**os.environ, "PYTHONWARNINGS": "ignore"})
+
+    def readline(self, timeout: float) -> str:
+        """One line of its stdout, ``""`` if it exited or said nothing within ``timeout`` s."""
+        if select.select([self.popen.stdout], [], [], timeout)[0]:
+            return self.popen.stdout.readline()
+        return ""
+
+    def why(self) -> str:
+        """Exit status and its last stderr line."""
+        code = self.popen.poll()
+        status = "still running" if code is None else (f"killed by signal {-code}" if code < 0 else f"exit {code}")
+        last = ""
+        if self._err is not None:
+            self._err.flush()
+            lines = [s for s in self.err_path.read_text(errors="replace").splitlines() if s.strip()]
+            last = f": {lines[-1].strip()}" if lines else ""
+        return f"{self.name} (pid {self.popen.pid}) {status}{last}"
+
+    def stop(self) -> None:
+        if self.popen.poll() is None:
+            self.popen.terminate()
+            try:
+                self.popen.wait(5)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait()
+        if self.popen.stdout is not None:
+            self.popen.stdout.close()
+        if self._err is not None:
+            self._err.close()
 
 
 def _pct(v) -> str:
     return "   n/a  " if v is None or v != v else f"{v:6.2f} %"
 
 
+def _free(endpoint: str) -> str | None:
+    """Why the demo's router cannot listen on ``endpoint`` (``tcp/127.0.0.1:PORT``), or ``None``."""
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.rpartition(":")
+    if proto != "tcp" or not port.isdigit():
+        return "not a tcp/HOST:PORT endpoint"
+    with socket.socket() as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as a server binds: TIME_WAIT is no use
+        try:
+            sock.bind((host.strip("[]"), int(port)))
+        except OSError as exc:
+            return f"{exc.strerror or exc} (another hil demo or router on it?)"
+    return None
+
+
+#: seconds to wait for a started process to say it is ready
+READY_S = 120.0
+
+
 def demo_main(args: argparse.Namespace) -> int:
-    """Start drive(s), a router and service(s) with ILC; print the summary table (or JSON)."""
+    """Start drive(s), a router and service(s) with ILC; print the summary table (or JSON).
+
+    Returns 0, or 1 naming the process that died (router, drive or service) and why; 2 for bad input.
+    """
     if not 1 <= args.drives <= 8:
-        print(f"hil demo: --drives={args.drives}: allowed 1..8", file=sys.stderr)
+        print(f"hil demo: --drives {args.drives}: allowed 1..8", file=sys.stderr)
         return 2
+    if not args.seconds > 0:
+        print(f"hil demo: --seconds {args.seconds}: allowed a number > 0", file=sys.stderr)
+        return 2
+    why = _free(args.router)
+    if why is not None:
+        print(f"hil demo: --router {args.router!r}: {why}; allowed: a free loopback endpoint, e.g. --router "
+              "tcp/127.0.0.1:7448", file=sys.stderr)
+        return 2
+    from .summary import iteration_table  # the emulator's model (scipy, control): imported only when needed
+
     mode = "lockstep" if args.lockstep else "realtime"
     py = sys.executable
-    procs: list[subprocess.Popen] = []
+    procs: list[_Proc] = []
     tmp = tempfile.TemporaryDirectory(prefix="hil-demo-")
+    failed: list[str] = []
+    summaries = []
     try:
-        router = _spawn([py, "-m", "hil.cli", "router", "-l", args.router, "--seconds", str(args.seconds + 120)])
+        router = _Proc("router", [py, "-m", "hil.cli", "router", "-l", args.router, "--seconds",
+                                  str(args.seconds + 120)], tmp.name)
         procs.append(router)
-        router.stdout.readline()
+        if not router.readline(READY_S):
+            failed.append(router.why())
+            raise _Died
         print(f"[demo] router on {args.router}; watch with: hil monitor -e {args.router}", file=sys.stderr, flush=True)
         services = []
         for i in range(args.drives):
-            drive = _spawn([py, "-m", "firmware_sim.cli", "--preset", args.preset, "--mode", mode, "--seed",
-                            str(i + 1), "--link", "socketcand://127.0.0.1:0", "--seconds", str(args.seconds + 120)])
+            drive = _Proc(f"drive d{i}", [py, "-m", "firmware_sim.cli", "--preset", args.preset, "--mode", mode,
+                                          "--seed", str(i + 1), "--link", "socketcand://127.0.0.1:0", "--seconds",
+                                          str(args.seconds + 120)], tmp.name)
             procs.append(drive)
-            link = json.loads(drive.stdout.readline())["ready"]
+            line = drive.readline(READY_S)
+            try:
+                link = json.loads(line)["ready"]
+            except (ValueError, KeyError, TypeError):
+                failed.append(drive.why())
+                raise _Died from None
             summary = Path(tmp.name) / f"d{i}.json"
-            svc = subprocess.Popen([py, "-m", "hil.cli", "run", "--link", link, "--drive", f"d{i}", "--method",
-                                    "ilc", "--seconds", str(args.seconds), "--summary", str(summary),
-                                    "-e", args.router], env={**os.environ, "PYTHONWARNINGS": "ignore"})
+            svc = _Proc(f"service d{i}", [py, "-m", "hil.cli", "run", "--link", link, "--drive", f"d{i}", "--method",
+                                          "ilc", "--seconds", str(args.seconds), "--summary", str(summary),
+                                          "-e", args.router], tmp.name, stdout=None, stderr=False)
             procs.append(svc)
             services.append((i + 1, svc, summary))
-            print(f"[demo] drive d{i} ({args.preset}, seed {i + 1}, {mode}) on {link}", file=sys.stderr, flush=True)
-        t0 = time.perf_counter()
-        while any(s.poll() is None for _, s, _ in services):
-            time.sleep(1.0)
-            print(f"[demo] {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
-        summaries = []
+            print(f"[demo] drive d{i} ({args.preset}, seed {i + 1}, {mode}, pid {drive.popen.pid}) on {link}; "
+                  f"service pid {svc.popen.pid}", file=sys.stderr, flush=True)
+        t0 = last = time.perf_counter()
+        while any(s.popen.poll() is None for _, s, _ in services):
+            time.sleep(0.2)
+            dead = [p for p in procs if p.popen.poll() is not None and p not in [s for _, s, _ in services]]
+            if dead:  # a router or drive gone before the services ended: nothing left to wait for
+                failed += [p.why() for p in dead]
+                raise _Died
+            if time.perf_counter() - last >= 5.0:
+                last = time.perf_counter()
+                print(f"[demo] {last - t0:.0f} s of {args.seconds:g} s", file=sys.stderr, flush=True)
+        failed += [f"{svc.why()} (its messages above)" for _, svc, _ in services if svc.popen.returncode != 0]
+        failed += [p.why() for p in procs if p.popen.poll() is not None and p not in [s for _, s, _ in services]]
         for seed, _, summary in services:
             history = json.loads(summary.read_text())["history"] if summary.exists() else []
             summaries.append(iteration_table(history, args.preset, seed))
+    except _Died:
+        pass
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-                with contextlib.suppress(subprocess.TimeoutExpired):
-                    p.wait(5)
+        for p in reversed(procs):
+            p.stop()
         tmp.cleanup()
+    for f in failed:
+        print(f"hil demo: {f}", file=sys.stderr)
+    if failed and not summaries:
+        return 1
     result = summaries[0] if args.drives == 1 else {"drives": summaries}
     if args.json:
         print(json.dumps(result))
     else:
         for s in summaries:
-            print(f"drive seed {s['seed']}: baseline {s['baseline_pes_3sigma_pct']:.2f} %  "
-                  f"final {s['final_pes_3sigma_pct']:.2f} %  floor {s['floor_pes_3sigma_pct']:.2f} %")
+            print(f"drive seed {s['seed']}: baseline {_pct(s['baseline_pes_3sigma_pct'])}  "
+                  f"final {_pct(s['final_pes_3sigma_pct'])}  floor {_pct(s['floor_pes_3sigma_pct'])}")
             rows = s["history"]
+            if not rows:
+                print("  (no revolution recorded)")
             for row in rows[:9] + (rows[-1:] if len(rows) > 9 else []):
                 print(f"  iteration {row['iteration']:3d}  PES 3σ {row['pes_3sigma_pct']:6.2f} %  "
                       f"RRO {_pct(row['rro_3sigma_pct'])}  NRRO {_pct(row['nrro_3sigma_pct'])}")
-    return 0
+    return 1 if failed else 0
+
+
+class _Died(Exception):
+    """A process the demo started is gone: stop and report it."""

@@ -17,8 +17,12 @@ import time
 import tomllib
 from typing import Any
 
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+try:
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+except ModuleNotFoundError as exc:  # a test library: in the [test] extra, not a dependency of the product
+    raise ModuleNotFoundError(f"hil.bench.fuzz needs hypothesis ({exc}): pip install -e '.[test]' "
+                              "(or pip install hypothesis)", name="hypothesis") from exc
 
 from firmware_sim.drive import drive_info
 from firmware_sim.preset import PRESET_DIR, Preset, PresetError, load_preset, parse_preset

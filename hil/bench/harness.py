@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -16,20 +17,42 @@ if TYPE_CHECKING:
     from hil.runtime.loop import CompensatorLoop
 
 
+#: seconds a started process may take to print its first line (imports and the servo loop's compilation
+#: take 5-10 s on this 2-core machine; far more under load)
+READY_TIMEOUT_S = 180.0
+
+
+def readline(proc: subprocess.Popen, timeout: float = READY_TIMEOUT_S) -> str:
+    """One line of ``proc``'s stdout (text mode); ``""`` at its end; :class:`TimeoutError` after ``timeout`` s.
+
+    Never blocks longer than ``timeout``: a child that hangs before saying anything cannot hang its caller.
+    A line split across writes is read whole once its first part arrived.
+    """
+    if not select.select([proc.stdout], [], [], timeout)[0]:
+        raise TimeoutError(f"{' '.join(map(str, proc.args))[:200]}: no line within {timeout:g} s")
+    return proc.stdout.readline()
+
+
 @contextmanager
 def drive_process(preset: str = "graham2006", mode: str = "lockstep", seed: int = 0, port: int = 0,
-                  extra: tuple[str, ...] = (), seconds: float = 3600.0) -> Iterator[tuple[subprocess.Popen, str]]:
+                  extra: tuple[str, ...] = (), seconds: float = 3600.0,
+                  ready_timeout: float = READY_TIMEOUT_S) -> Iterator[tuple[subprocess.Popen, str]]:
     """A ``firmware-sim`` process serving socketcand on loopback; yields (process, link URL).
 
-    The process stops by itself after ``seconds`` and is ended (by its id) on exit.
+    The process stops by itself after ``seconds`` and is ended (by its id) on exit; one that has not said it is
+    ready within ``ready_timeout`` s raises :class:`RuntimeError` (and is ended).
     """
     cmd = [sys.executable, "-m", "firmware_sim.cli", "--preset", preset, "--mode", mode, "--seed", str(seed),
            "--link", f"socketcand://127.0.0.1:{port}", "--seconds", str(seconds), *extra]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONWARNINGS": "ignore"})
     try:
-        line = proc.stdout.readline()
+        try:
+            line = readline(proc, ready_timeout)
+        except TimeoutError as exc:
+            raise RuntimeError(f"firmware-sim did not start: {exc}") from None
         if not line:
+            proc.wait(10)
             raise RuntimeError(f"firmware-sim did not start: {proc.stderr.read()[-2000:]}")
         yield proc, json.loads(line)["ready"]
     finally:
