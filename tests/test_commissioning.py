@@ -204,3 +204,27 @@ def test_probes_grow_from_the_answer_and_keep_the_budget(preset):
     assert plan.pes_3sigma_max <= limit
     if preset == "shahsavari2014":
         assert [stage for stage, _ in steps].count("baseline") == 2
+
+
+def test_a_measurement_whose_pes_was_lost_is_run_again_then_refused():
+    # a link fault can leave a measurement with no complete revolution pair: the plan runs the same
+    # measurement again (REDO = 2 times in all), then stops with the reason
+    info = drive_info(load_preset("graham2006"))
+    n = info.sectors
+    plan = Commissioning(info, n, Budget(baseline_revolutions=16))
+    rng = np.random.default_rng(1)
+    for r in range(17):
+        plan.step.process(r * n, 0.01 * rng.standard_normal(n))
+        plan.revolution(0.01 * rng.standard_normal(n))
+    assert plan.advance() and plan.stage == "probe_dac"
+    k = 17 * n
+    for attempt in range(3):
+        step = plan.step
+        step.prime(k)
+        step.process(step.end - 1, np.zeros(1))  # only the schedule's last sample arrives
+        assert step.done
+        k = step.end
+        assert plan.advance()
+        if attempt < 2:
+            assert plan.error is None and plan.step is step and step.start is None  # restarted
+    assert plan.finished and "complete revolution pairs" in plan.error and "(2 times)" in plan.error

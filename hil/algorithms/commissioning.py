@@ -33,7 +33,7 @@ from hil.model.rational import fit_path
 from hil.model.response import FrequencyResponse, all_harmonics
 
 from .base import Compensator, Injection
-from .identification import IdentificationError, SensitivityMeasurement, next_boundary
+from .identification import IdentificationError, LostPesError, SensitivityMeasurement, next_boundary
 from .spectrum import baseline_statistics, detect_lines, rro_changed
 
 #: the fit grid is this many times finer than the rotation harmonics
@@ -58,6 +58,8 @@ WINDOW_SAMPLES = 1024
 PROBES = 8
 #: shares of a channel's time taken by its sized stages: the first shaped pass, its refinement, the grid
 STAGE_SHARES = {"first": 0.2, "refine": 0.45, "grid": 0.35}
+#: measurements run again, in all, when their PES was lost (a link fault) before commissioning gives up
+REDO = 2
 #: baselines recorded again when the RRO changed within one, before commissioning gives up
 BASELINE_TRIES = 2
 
@@ -170,6 +172,7 @@ class Commissioning:
         self._order = [Channel.DAC, Channel.REF]
         self._result: DriveModelFile | None = None
         self._baseline_tries = 0
+        self._redone = 0  # measurements run again after their PES was lost
         self._allotment: dict[Channel, float] = {}  # channel -> drive samples for its sized stages
         #: revolutions in the budget's 3-sigma window
         self.window = -(-WINDOW_SAMPLES // info.sectors)
@@ -214,6 +217,12 @@ class Commissioning:
             return False
         try:
             self._advance()
+        except LostPesError as exc:
+            self._redone += 1
+            if self._redone > REDO:
+                self.error = f"{self.stage}: {exc} ({REDO} times)"
+            else:
+                self.step.restore({})  # the same measurement again, from the next boundary it sees
         except (CommissioningError, IdentificationError, ParameterError) as exc:
             self.error = f"{self.stage}: {exc}"
         return True
@@ -251,6 +260,8 @@ class Commissioning:
         if self.stage.startswith("probe"):
             try:
                 measured = step.result()
+            except LostPesError:
+                raise
             except IdentificationError:
                 measured = None
             if measured is None or self._too_small(step, measured):
@@ -295,10 +306,11 @@ class Commissioning:
                                      f"{amp:.3g} ({amp / self.info.full_scale(channel):.0%} of full scale)")
         if last is not None:
             answer = last.answer_sigma()
-            growth = PROBE_GROWTH if not answer > 0 else self._target_sigma() / answer
+            # no difference at all between +x and -x (a noise-free deaf channel): the full growth
+            growth = PROBE_GROWTH if answer == 0 else self._target_sigma() / answer
             if measured is not None:
                 growth = min(growth, self._growth(channel, measured, amp))
-            amp = min(full, amp * float(np.clip(growth, 1.0, PROBE_GROWTH)))
+            amp = min(full, amp * (float(np.clip(growth, 1.0, PROBE_GROWTH)) if np.isfinite(growth) else 1.0))
         self._probe[channel] = (amp, tries + 1)
         self._start(f"probe_{channel.name.lower()}", SensitivityMeasurement(
             self.info, self.lookahead, channel, amplitude=amp, revolutions=2 ** min(tries + 1, 5), excitations=2,
@@ -339,7 +351,11 @@ class Commissioning:
         upper = FrequencyResponse(estimate.harmonics, estimate.values * (1 + estimate.relative_uncertainty),
                                   estimate.sectors, estimate.fs_hz, estimate.channel)
         estimate = upper
-        lines = 1 / np.maximum(mag * (1 + unc), 1e-12 * mag.max())  # equal PES lines at that bound
+        # equal signal-to-noise at every line, at that bound: PES lines shaped like the baseline's noise, which
+        # for a given PES power makes the worst line's error smallest (a line near the sensitivity peak
+        # carries several times the noise of one far above it)
+        noise = self._line_noise(f, period)  # std of one period's DFT line of the PES noise, per line
+        lines = noise / np.maximum(mag * (1 + unc), 1e-12 * mag.max())
         full = self.amplitude * self.info.full_scale(channel)
         probe = SensitivityMeasurement(self.info, self.lookahead, channel, harmonics, amplitude=full,
                                        revolutions=2, settle=1, lines=lines, period=period)
@@ -351,7 +367,6 @@ class Commissioning:
                                      f"track: no room under the budget's {self.budget.pes_abs_max_track:g} track")
         scale = min(1.0, self._target_sigma() / sigma, room / peak)
         # amplitude traded for time: periods needed for line_error at every line, from the baseline's noise
-        noise = self._line_noise(f, period)  # std of one period's DFT line of the PES noise, per line
         signal = np.abs(np.fft.rfft(pes * scale, axis=1))[:, harmonics].min(axis=0)
         pairs = int(np.ceil(np.max((noise / (np.sqrt(2) * signal * line_error)) ** 2)))
         excitations, settle = 4, 1

@@ -34,6 +34,10 @@ class IdentificationError(RuntimeError):
     """A measurement that cannot give a usable frequency response (names the harmonics)."""
 
 
+class LostPesError(IdentificationError):
+    """Too much of a measurement's PES never arrived: the same measurement may be run again."""
+
+
 def multisine(sectors: int, harmonics: Any, amplitude: float, seed: int | tuple[int, ...] | None = None,
               full_scale: float | None = None, lines: Any = None) -> np.ndarray:
     """One revolution (``sectors`` samples) of a multisine with lines at ``harmonics``.
@@ -248,7 +252,7 @@ class SensitivityMeasurement(Compensator):
         per_rev = ((spectra[1::2] - spectra[0::2]) / (2 * x)).reshape(-1, h.size)  # -H x = (pes+ - pes-) / 2
         per_rev = per_rev[np.all(np.isfinite(per_rev), axis=1)]
         if per_rev.shape[0] < 2:
-            raise IdentificationError(f"only {per_rev.shape[0]} complete revolution pairs of "
+            raise LostPesError(f"only {per_rev.shape[0]} complete revolution pairs of "
                                       f"{self._pes.shape[0] // 2 * self.revolutions}; need >= 2 "
                                       "(PES blocks were lost)")
         value = per_rev.mean(axis=0)
