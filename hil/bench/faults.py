@@ -673,7 +673,8 @@ def _fds() -> int:
 
 def soak(url: str, minutes: float, workdir: Path, restart_every: int = 5) -> dict:
     """A bounded lockstep run cycling through every method with start/hold/resume/stop, the service
-    closed and opened again (same state directory) every ``restart_every`` cycles.
+    closed and opened again (same state directory) every ``restart_every`` cycles, after the drive
+    was commissioned once (its model is loaded from the state directory at every start).
 
     Measures lost frames (ours and the drive's, and link faults; goal 0 without injected faults), the
     growth of this process's VmRSS after the first restart (the service runs in it; goal <= 5 MB) and
@@ -685,6 +686,9 @@ def soak(url: str, minutes: float, workdir: Path, restart_every: int = 5) -> dic
     lost = {"pes_lost": 0, "drive_lost": 0, "link_faults": 0}
     rss0 = fds0 = None
     refused: list[str] = []
+    with running_service(url, store=store) as svc:  # MFX-LMS and ARC need the drive's model: commission it once;
+        _progress("soak: commissioning the drive")  # every restart loads it from the state directory
+        svc.commission()
     while time.perf_counter() < t_end:
         with running_service(url, store=store) as svc:
             for _ in range(restart_every):
