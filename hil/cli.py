@@ -344,6 +344,37 @@ def _check_router(args: argparse.Namespace) -> None:
                          "starts one on tcp/127.0.0.1:7447)", "no zenoh router reachable (" + "; ".join(reasons) + ")")
 
 
+def _check_listen(args: argparse.Namespace) -> None:
+    """``hil router``: its config file and credentials exist and its tcp endpoints can be listened on."""
+    import socket
+    from pathlib import Path
+
+    import zenoh
+
+    from hil.telemetry.zenoh_config import config_from_args
+
+    for option, path in (("-c/--config", args.config), ("--credentials", args.credentials)):
+        if path is not None and not Path(path).is_file():
+            raise UsageError(option, path, "an existing file", "no such file")
+    try:
+        config = config_from_args(args)
+    except zenoh.ZError as exc:
+        raise UsageError("-c/--config", args.config, "a valid zenoh JSON5 configuration",
+                         _zenoh_message(exc)) from None
+    for endpoint in _zenoh_endpoints(json.loads(config.get_json("listen/endpoints"))):
+        proto, _, address = str(endpoint).partition("/")
+        host, _, port = address.split("#")[0].rpartition(":")
+        if proto != "tcp" or not port.isdigit():
+            continue
+        with socket.socket(socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as zenoh binds
+            try:
+                sock.bind((host.strip("[]"), int(port)))
+            except OSError as exc:
+                raise UsageError("-l/--listen", endpoint, "a free local endpoint, e.g. tcp/127.0.0.1:7448",
+                                 exc.strerror or str(exc)) from None
+
+
 def _zenoh_message(exc: BaseException) -> str:
     """A zenoh error without its Rust source location."""
     text = str(exc).strip()
@@ -405,8 +436,10 @@ def _check(args: argparse.Namespace) -> None:
     elif cmd == "commission":
         _json_object(args.params)
         _check_link(args.link)
-    elif cmd in ("monitor",):
+    elif cmd == "monitor":
         _check_router(args)
+    elif cmd == "router":
+        _check_listen(args)
     elif cmd == "report":
         from pathlib import Path
 
@@ -444,6 +477,11 @@ def main(argv: list[str] | None = None) -> int:
             raise
         import zenoh
 
+        from hil.core import ParameterError
+
+        if isinstance(exc, ParameterError):  # a parameter out of its range: names the field and the range
+            print(f"{prog}: {exc}", file=sys.stderr)
+            return 2
         if isinstance(exc, zenoh.ZError):
             print(f"{prog}: zenoh: {_zenoh_message(exc)}", file=sys.stderr)
             return 2 if "connect" in str(exc).lower() else 1

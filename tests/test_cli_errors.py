@@ -124,6 +124,16 @@ def test_ctl_missing_config_file(tmp_path):
     _refused(_run("hil.cli", "ctl", "status", "-c", str(tmp_path / "none.json5")), "-c/--config", "no such file")
 
 
+def test_router_endpoint_in_use(listening):
+    ep = f"tcp/127.0.0.1:{listening}"
+    _refused(_run("hil.cli", "router", "-l", ep, "--seconds", "1"), "-l/--listen", ep, "in use")
+
+
+def test_router_missing_credentials(tmp_path):
+    _refused(_run("hil.cli", "router", "--credentials", str(tmp_path / "none.txt"), "-l", free_endpoint(),
+                  "--seconds", "1"), "--credentials", "no such file")
+
+
 def test_report_missing_run(tmp_path):
     _refused(_run("hil.cli", "report", str(tmp_path / "none"), "--out", str(tmp_path)), "RUN", "none",
              "no such directory")

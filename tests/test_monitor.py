@@ -14,6 +14,8 @@ from hil.telemetry.monitor import MonitorModel, monitor_main, render, sparkline
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.zenoh_config import free_endpoint, session_config
 
+from .waits import until
+
 NOW = 1_700_000_000.0
 
 
@@ -84,7 +86,7 @@ def router():
         yield endpoint
 
 
-def _publish(session: zenoh.Session, stop: threading.Event) -> None:
+def _publish(session: zenoh.Session, stop: threading.Event, sent: threading.Event) -> None:
     with TelemetryPublisher(session, "lab", "m1") as pub:
         pub.state({"state": "running", "method": "arc"})
         rev = 0
@@ -92,16 +94,18 @@ def _publish(session: zenoh.Session, stop: threading.Event) -> None:
             pub.stats({"revolution": rev, "pes_3sigma_pct": 5.0 - 0.01 * rev})
             pub.link({"late": 0, "lost": rev, "clamped": 0, "lookahead": 2})
             rev += 1
+            if pub.sent >= 3:  # the state and some stats are on the wire
+                sent.set()
 
 
 @pytest.fixture
 def live_drive(router):
     """A drive publishing stats every 50 ms; its state was sent before any monitor started."""
-    stop = threading.Event()
+    stop, sent = threading.Event(), threading.Event()
     with zenoh.open(session_config("client", connect=[router])) as session:
-        thread = threading.Thread(target=_publish, args=(session, stop))
+        thread = threading.Thread(target=_publish, args=(session, stop, sent))
         thread.start()
-        time.sleep(0.3)
+        assert sent.wait(30)
         yield router
         stop.set()
         thread.join(5)
@@ -114,10 +118,7 @@ def test_model_fed_by_zenoh(live_drive):
         session.liveliness().declare_subscriber("hil/*/*/alive", model.on_sample, history=True)
         session.get("hil/*/*/state", model.on_reply)
         view = model.view("lab", "m1")
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and (len(view.sigma_history) < 3 or not view.state):
-            model.drain()
-            time.sleep(0.05)
+        assert until(lambda: model.drain() >= 0 and len(view.sigma_history) >= 3 and view.state, interval=0.05)
     assert view.state["state"] == "running" and view.alive is True  # late joiner still sees the state
     assert view.stats["pes_3sigma_pct"] <= 5.0 and view.link["lookahead"] == 2
 

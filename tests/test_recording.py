@@ -99,7 +99,17 @@ rec = Recorder(sys.argv[1], {{}}, info, flush_interval_s=0.1)
 for k in range(0, 8400 * 2, 100):
     rec.pes(k, np.full(100, k, dtype=float))
 rec.event("state", {{"state": "tracking"}})
-time.sleep(0.5)
+
+def written():  # the writer thread has flushed all of that (a wait on the files, not a fixed sleep)
+    try:
+        with open(sys.argv[1] + "/pes.f32", "rb") as f, open(sys.argv[1] + "/telemetry.jsonl", "rb") as t:
+            return len(f.read()) >= 16800 * 4 and b"tracking" in t.read()
+    except OSError:
+        return False
+
+deadline = time.monotonic() + 60
+while not written() and time.monotonic() < deadline:
+    time.sleep(0.01)
 rec.pes(10**6, np.ones(100))   # pending when the process dies
 print("ready", flush=True)
 time.sleep(60)
