@@ -1,6 +1,7 @@
 """Waits on a condition with a timeout, instead of fixed sleeps (zenoh declarations, child processes).
 
-Each returns whether the condition held; callers assert it, so a wait that times out fails its test with
+Matching status (publishers and queriers) is in eclipse-zenoh's Python API from 1.5 (the ``[test]`` extra's
+floor). Each returns whether the condition held; callers assert it, so a wait that times out fails its test with
 a message instead of a later, stranger assert.
 """
 
@@ -26,11 +27,16 @@ def until(predicate: Callable[[], object], timeout: float = TIMEOUT_S, interval:
     return bool(predicate())
 
 
+def _matching(entity) -> bool:
+    status = entity.matching_status  # a MatchingStatus (its stub in 1.5 says bool)
+    return bool(getattr(status, "matching", status))
+
+
 def subscribed(session: zenoh.Session, key_expr: str, timeout: float = TIMEOUT_S) -> bool:
     """Some subscriber matches a put on ``key_expr`` from ``session`` (its declaration has propagated)."""
     publisher = session.declare_publisher(key_expr)
     try:
-        return until(lambda: publisher.matching_status.matching, timeout)
+        return until(lambda: _matching(publisher), timeout)
     finally:
         publisher.undeclare()
 
@@ -39,6 +45,6 @@ def answering(session: zenoh.Session, key_expr: str, timeout: float = TIMEOUT_S)
     """Some queryable matches a query on ``key_expr`` from ``session`` (its declaration has propagated)."""
     querier = session.declare_querier(key_expr)
     try:
-        return until(lambda: querier.matching_status.matching, timeout)
+        return until(lambda: _matching(querier), timeout)
     finally:
         querier.undeclare()
