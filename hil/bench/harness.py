@@ -26,7 +26,9 @@ def readline(proc: subprocess.Popen, timeout: float = READY_TIMEOUT_S) -> str:
     """One line of ``proc``'s stdout (text mode); ``""`` at its end; :class:`TimeoutError` after ``timeout`` s.
 
     Never blocks longer than ``timeout``: a child that hangs before saying anything cannot hang its caller.
-    A line split across writes is read whole once its first part arrived.
+    A line split across writes is read whole once its first part arrived. Meant for a child's first lines
+    (its "ready"): lines that arrived together with an earlier one sit in the pipe's reader buffer, which
+    ``select`` does not see, so call it only while nothing is buffered.
     """
     if not select.select([proc.stdout], [], [], timeout)[0]:
         raise TimeoutError(f"{' '.join(map(str, proc.args))[:200]}: no line within {timeout:g} s")
