@@ -345,11 +345,17 @@ class Commissioning:
                line_error: float, stage: str) -> SensitivityMeasurement:
         """A shaped multisine at the amplitude the budget allows, averaged long enough for ``line_error``."""
         f = harmonics * self.info.fs_hz / period
-        mag = np.interp(f, estimate.freq_hz, np.abs(estimate.values))
-        unc = np.interp(f, estimate.freq_hz, estimate.relative_uncertainty)
-        # sized on the upper bound of |H| (where the estimate is unsure, the drive may answer more than it says)
-        upper = FrequencyResponse(estimate.harmonics, estimate.values * (1 + estimate.relative_uncertainty),
-                                  estimate.sectors, estimate.fs_hz, estimate.channel)
+        # lines without two estimates carry no information: their neighbours' is interpolated instead
+        known = estimate.beta_hi < 1e11
+        nominal = FrequencyResponse(estimate.harmonics[known], estimate.values[known], estimate.sectors,
+                                    estimate.fs_hz, estimate.channel)
+        unc_known = estimate.relative_uncertainty[known]
+        mag = np.interp(f, nominal.freq_hz, np.abs(nominal.values))
+        unc = np.interp(f, nominal.freq_hz, unc_known)
+        # the budget is checked on the upper bound of |H| (where the estimate is unsure, the drive may
+        # answer more than it says); the averaging needed is counted on the estimate itself
+        upper = FrequencyResponse(nominal.harmonics, nominal.values * (1 + unc_known), nominal.sectors,
+                                  nominal.fs_hz, nominal.channel)
         estimate = upper
         # equal signal-to-noise at every line, at that bound: PES lines shaped like the baseline's noise, which
         # for a given PES power makes the worst line's error smallest (a line near the sensitivity peak
@@ -367,7 +373,8 @@ class Commissioning:
                                      f"track: no room under the budget's {self.budget.pes_abs_max_track:g} track")
         scale = min(1.0, self._target_sigma() / sigma, room / peak)
         # amplitude traded for time: periods needed for line_error at every line, from the baseline's noise
-        signal = np.abs(np.fft.rfft(pes * scale, axis=1))[:, harmonics].min(axis=0)
+        signal = np.abs(np.fft.rfft(excitation_response(nominal, probe.excitation) * scale, axis=1))[:, harmonics]
+        signal = signal.min(axis=0)
         pairs = int(np.ceil(np.max((noise / (np.sqrt(2) * signal * line_error)) ** 2)))
         excitations, settle = 4, 1
         revolutions = max(2, -(-pairs // excitations))

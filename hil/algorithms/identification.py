@@ -249,24 +249,32 @@ class SensitivityMeasurement(Compensator):
         n, h = self.period, self.harmonics
         spectra = np.fft.fft(self._pes, axis=-1)[..., h]  # NaN rows for incomplete revolutions
         x = np.fft.fft(self.excitation, axis=-1)[:, None, h]
-        per_rev = ((spectra[1::2] - spectra[0::2]) / (2 * x)).reshape(-1, h.size)  # -H x = (pes+ - pes-) / 2
-        per_rev = per_rev[np.all(np.isfinite(per_rev), axis=1)]
+        diff = spectra[1::2] - spectra[0::2]  # (excitations, revolutions, harmonics): -2 H x
+        complete = np.all(np.isfinite(diff), axis=-1)
+        with np.errstate(divide="ignore", invalid="ignore"):  # a line the wire's rounding left at zero
+            per_rev = np.where(np.abs(x) > 0, diff / (2 * x), np.nan)[complete]  # (pairs, harmonics)
         if per_rev.shape[0] < 2:
             raise LostPesError(f"only {per_rev.shape[0]} complete revolution pairs of "
-                                      f"{self._pes.shape[0] // 2 * self.revolutions}; need >= 2 "
-                                      "(PES blocks were lost)")
-        value = per_rev.mean(axis=0)
+                               f"{self._pes.shape[0] // 2 * self.revolutions}; need >= 2 (PES blocks were lost)")
+        count = np.sum(np.isfinite(per_rev), axis=0)  # estimates per harmonic
+        with np.errstate(invalid="ignore"):
+            value = np.where(count > 0, np.nanmean(per_rev, axis=0), 0)
         # a response line far below the PES resolution is no measurement: every line so is a deaf
-        # channel; some lines so are lines within the noise, kept with their (large) spread as bounds
-        line = 2 / n * np.abs(value) * np.abs(x).min(axis=(0, 1))
-        deaf = ~(line >= 1e-3 * self.info.pes_lsb_track)
+        # channel; some lines so (or lines with fewer than two estimates) are lines within the noise,
+        # kept with their (large) spread as bounds
+        smallest = np.min(np.where(np.abs(x) > 0, np.abs(x), np.inf), axis=(0, 1))
+        line = 2 / n * np.abs(value) * np.where(np.isfinite(smallest), smallest, 0)
+        deaf = ~(line >= 1e-3 * self.info.pes_lsb_track) | (count < 2)
         if np.all(deaf):
             raise IdentificationError(f"zero (singular) response estimate at harmonic(s) {self._hz(h)}: "
                                       f"the PES did not respond to the {self.channel.name} excitation")
         rel = per_rev / np.where(value == 0, 1e-300, value)
-        sem = self.n_sigma / np.sqrt(rel.shape[0])
-        beta = np.minimum(sem * np.std(np.abs(rel), axis=0, ddof=1), 1e12)
-        phi = np.where(deaf, np.pi, np.minimum(sem * np.std(np.angle(rel), axis=0, ddof=1), np.pi))
+        sem = self.n_sigma / np.sqrt(np.maximum(count, 1))
+        with np.errstate(invalid="ignore"):
+            spread_mag = np.nan_to_num(np.nanstd(np.abs(rel), axis=0, ddof=1), nan=1e12)
+            spread_phase = np.nan_to_num(np.nanstd(np.angle(rel), axis=0, ddof=1), nan=np.pi)
+        beta = np.where(count < 2, 1e12, np.minimum(sem * spread_mag, 1e12))
+        phi = np.where(deaf, np.pi, np.minimum(sem * spread_phase, np.pi))
         if np.all(beta >= 1):
             raise IdentificationError(f"response indistinguishable from noise at every harmonic (relative "
                                       f"{self.n_sigma:g}-sigma spread >= 1 at {self._hz(h)}): the PES did "
@@ -274,7 +282,7 @@ class SensitivityMeasurement(Compensator):
         if 2 * h[-1] == n:  # at Nyquist a real loop's response is real: drop the rounding residue
             value[-1] = value[-1].real
         return FrequencyResponse(h, value, n, self.info.fs_hz, self.channel, beta, beta.copy(), phi,
-                                 rel.shape[0])
+                                 int(count.max()))
 
     def answer_sigma(self) -> float:
         """Standard deviation of the PES the excitation caused, noise included (an upper estimate).
