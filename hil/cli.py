@@ -40,20 +40,30 @@ def _bench_link(args: argparse.Namespace) -> int:
                              args.realtime_lookahead), args.json)
 
 
+def _model_args(p: argparse.ArgumentParser) -> None:
+    from hil.bench.product import MODEL_SOURCES
+
+    p.add_argument("--model", default="commission", choices=MODEL_SOURCES,
+                   help="design from the drive commissioned over the link (default) or from the oracle model")
+    p.add_argument("--no-oracle", action="store_true", help="skip the oracle run beside the commissioned one")
+
+
 def _bench_ilc(args: argparse.Namespace) -> int:
     from hil.bench.ilc import bench_ilc
 
     return _print(bench_ilc(args.preset, args.iterations, args.seed, args.plant_index, args.plot, args.gamma,
-                            args.revolutions, args.averaging, args.verify_revolutions), args.json)
+                            args.revolutions, args.averaging, args.verify_revolutions, model=args.model,
+                            oracle=not args.no_oracle), args.json)
 
 
 def _bench_arc(args: argparse.Namespace) -> int:
     from hil.bench.arc import ROWS, bench_arc
 
-    args.rows = args.rows or ",".join(ROWS)
-    return _print(bench_arc(args.preset, args.seconds, args.lookahead, args.seed, tuple(args.rows.split(",")),
+    rows = tuple(r for r in (",".join(ROWS) if args.rows == "all" else args.rows or "").split(",") if r)
+    return _print(bench_arc(args.preset, args.seconds, args.lookahead, args.seed, rows,
                             args.locations, plot=args.plot, realtime_seconds=args.realtime_seconds,
-                            realtime_lookahead=args.realtime_lookahead, rt_priority=args.rt_priority), args.json)
+                            realtime_lookahead=args.realtime_lookahead, rt_priority=args.rt_priority,
+                            model=args.model, oracle=not args.no_oracle), args.json)
 
 
 def _bench_mfxlms(args: argparse.Namespace) -> int:
@@ -61,7 +71,7 @@ def _bench_mfxlms(args: argparse.Namespace) -> int:
 
     compare = tuple(a for a in args.compare.split(",") if a)
     return _print(bench_mfxlms(args.preset, args.plants, args.revolutions, args.harmonics, args.algorithm, compare,
-                               args.seed, plot=args.plot), args.json)
+                               args.seed, plot=args.plot, model=args.model, oracle=not args.no_oracle), args.json)
 
 
 def _bench_telemetry(args: argparse.Namespace) -> int:
@@ -172,18 +182,20 @@ def _bench_parsers(parser: argparse.ArgumentParser) -> None:
     bi.add_argument("--averaging", type=int, default=8, help="gamma_i = gamma / min(i + 1, averaging)")
     bi.add_argument("--verify-revolutions", type=int, default=64, help="revolutions measuring the final table")
     bi.add_argument("--plot", default=None, help="directory for the paper's figures (PNG)")
+    _model_args(bi)
     bi.set_defaults(func=_bench_ilc)
     ba = bsub.add_parser("arc", help="multiple-period adaptive-repetitive control (Perez-Arancibia et al.)")
     ba.add_argument("--preset", default="perez2008")
     ba.add_argument("--seconds", type=float, default=10.0, help="drive time per table cell")
     ba.add_argument("--lookahead", type=int, default=5, help="look-ahead of the lockstep runs [samples]")
     ba.add_argument("--seed", type=int, default=1)
-    ba.add_argument("--rows", default=None, help="comma-separated table rows (default: all of hil.bench.arc.ROWS)")
+    ba.add_argument("--rows", default=None, help="the paper's Table I rows, comma-separated, or all (default: none)")
     ba.add_argument("--plot", default=None, help="directory for the paper's figures 7-9 (PNG)")
     ba.add_argument("--realtime-seconds", type=float, default=20.0, help="the real-time leg's length (0: skip)")
     ba.add_argument("--realtime-lookahead", type=int, default=80, help="the real-time leg's look-ahead [samples]")
     ba.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority of the real-time leg (0: off)")
-    ba.add_argument("--locations", type=int, default=6, help="RRO profiles/seeds of the Table II comparison")
+    ba.add_argument("--locations", type=int, default=0, help="RRO profiles/seeds of the Table II comparison")
+    _model_args(ba)
     ba.set_defaults(func=_bench_arc)
     bm = bsub.add_parser("mfxlms", help="adaptive repetitive control by modified filtered-x LMS (Shahsavari 2014)")
     bm.add_argument("--preset", default="shahsavari2014")
@@ -194,6 +206,7 @@ def _bench_parsers(parser: argparse.ArgumentParser) -> None:
     bm.add_argument("--compare", default="", help="also run these on plant 0, e.g. lms,nlms,rls")
     bm.add_argument("--seed", type=int, default=1)
     bm.add_argument("--plot", default=None, help="directory for the paper's figures (PNG)")
+    _model_args(bm)
     bm.set_defaults(func=_bench_mfxlms)
     bt = bsub.add_parser("telemetry", help="telemetry cost and a slow subscriber's effect on the loop")
     bt.add_argument("--preset", default="graham2006")
@@ -208,6 +221,10 @@ def _bench_parsers(parser: argparse.ArgumentParser) -> None:
 
     bc = add_commission_args(bsub.add_parser("commission", help="commission a drive, score the model against truth"))
     bc.set_defaults(func=commission_main)
+    from hil.bench.methods import add_methods_args, methods_main
+
+    bq = add_methods_args(bsub.add_parser("methods", help="every method with its defaults on a commissioned drive"))
+    bq.set_defaults(func=methods_main)
     for b in (bl, bi, ba, bm, bt, bf, bc):
         b.add_argument("--json", action="store_true", help="print one JSON object")
 
