@@ -349,7 +349,7 @@ class Commissioning:
         known = estimate.beta_hi < 1e11
         nominal = FrequencyResponse(estimate.harmonics[known], estimate.values[known], estimate.sectors,
                                     estimate.fs_hz, estimate.channel)
-        unc_known = estimate.relative_uncertainty[known]
+        unc_known = np.minimum(estimate.relative_uncertainty[known], 1.0)  # beyond 1: within the noise
         mag = np.interp(f, nominal.freq_hz, np.abs(nominal.values))
         unc = np.interp(f, nominal.freq_hz, unc_known)
         # the budget is checked on the upper bound of |H| (where the estimate is unsure, the drive may
@@ -361,7 +361,7 @@ class Commissioning:
         # for a given PES power makes the worst line's error smallest (a line near the sensitivity peak
         # carries several times the noise of one far above it)
         noise = self._line_noise(f, period)  # std of one period's DFT line of the PES noise, per line
-        lines = noise / np.maximum(mag * (1 + unc), 1e-12 * mag.max())
+        lines = noise / np.maximum(mag, 1e-12 * mag.max())
         full = self.amplitude * self.info.full_scale(channel)
         probe = SensitivityMeasurement(self.info, self.lookahead, channel, harmonics, amplitude=full,
                                        revolutions=2, settle=1, lines=lines, period=period)
@@ -373,8 +373,10 @@ class Commissioning:
                                      f"track: no room under the budget's {self.budget.pes_abs_max_track:g} track")
         scale = min(1.0, self._target_sigma() / sigma, room / peak)
         # amplitude traded for time: periods needed for line_error at every line, from the baseline's noise
+        # the averaging is counted on the lower bound of each line (where the estimate is unsure, the drive
+        # may answer less than it says), at least a quarter of the estimate
         signal = np.abs(np.fft.rfft(excitation_response(nominal, probe.excitation) * scale, axis=1))[:, harmonics]
-        signal = signal.min(axis=0)
+        signal = signal.min(axis=0) * np.maximum(1 - unc, 0.25)
         pairs = int(np.ceil(np.max((noise / (np.sqrt(2) * signal * line_error)) ** 2)))
         excitations, settle = 4, 1
         revolutions = max(2, -(-pairs // excitations))
