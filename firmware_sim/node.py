@@ -210,14 +210,14 @@ class DriveNode:
             d.counters.flags.clear()
 
     def status(self) -> codec.DriveStatus:
-        c, sat = self.drive.counters, 0xFFFF
+        c, wrap = self.drive.counters, 0x10000  # cumulative, modulo 2^16: the receiver differences them
         flags = codec.StatusFlags(0)
         for name in c.flags:
             flags |= codec.StatusFlags[name.upper()]
         if self.state == WATCHDOG:
             flags |= codec.StatusFlags.WATCHDOG
-        return codec.DriveStatus(state=codec.DriveState(self.state), flags=flags, late=min(c.late, sat),
-                                 lost=min(c.lost, sat), clamped=min(c.clamped, sat))
+        return codec.DriveStatus(state=codec.DriveState(self.state), flags=flags, late=c.late % wrap,
+                                 lost=c.lost % wrap, clamped=c.clamped % wrap)
 
     def _trip(self) -> None:
         self.state = WATCHDOG

@@ -12,7 +12,7 @@ from hil.bench.harness import drive_process, readline
 from hil.core import Channel
 from hil.protocol import codec
 from hil.protocol.link import Link, bus_config
-from hil.runtime.loop import CompensatorLoop
+from hil.runtime.loop import CompensatorLoop, LoopCounters
 
 
 def _run(loop, comp, samples):
@@ -153,3 +153,22 @@ def test_socketcand_messages_are_split_and_runaway_garbage_dropped():
     assert split_messages(b"junk< a >< frame 1 >< b") == ([b"< a >", b"< frame 1 >"], b"< b", False)
     assert split_messages(b"no message") == ([], b"", False)
     assert split_messages(b"< " + b"x" * 5000, limit=4096) == ([], b"", True)
+
+
+def test_drive_status_counters_wrap_and_are_differenced():
+    # the drive's DRIVE_STATUS late/lost/clamped count since it started, modulo 2^16 (a saturating
+    # counter stopped at 65535 and hid every later late sample: the flaky real-time fault test);
+    # the loop adds up the differences, across the wrap, from its link's first DRIVE_STATUS on
+    loop = CompensatorLoop.__new__(CompensatorLoop)  # only the DRIVE_STATUS accounting is exercised
+    loop.counters, loop._status_raw, loop.compensator, loop.pes_next = LoopCounters(), None, None, None
+    for late in (65000, 65530, 4, 100):  # 65530 -> 4 wraps: 10 more
+        loop._frame(codec.DriveStatus(state=codec.DriveState.IDLE, flags=codec.StatusFlags(0), late=late,
+                                      lost=7, clamped=0))
+    assert loop.counters.drive_status["drive_late"] == 65000 + 530 + 10 + 96
+    assert loop.counters.drive_status["drive_lost"] == 7
+    # a new loop on the same counters (a reconnection) starts its differences at its first status
+    again = CompensatorLoop.__new__(CompensatorLoop)
+    again.counters, again._status_raw, again.compensator, again.pes_next = loop.counters, None, None, None
+    again._frame(codec.DriveStatus(state=codec.DriveState.IDLE, flags=codec.StatusFlags(0), late=500, lost=7,
+                                   clamped=0))
+    assert again.counters.drive_status["drive_late"] == 65636

@@ -24,8 +24,10 @@ id      message           direction   payload
 
 The drive sends DRIVE_SYNC once per revolution just before the first PES batch of
 that revolution, and DRIVE_STATUS once per revolution; the compensator sends
-COMP_HEARTBEAT once per revolution. Counters (late, lost, clamped, errors) saturate
-at 65535 (:func:`encode` saturates them). DRIVE_INFO pages: 0 version, batch,
+COMP_HEARTBEAT once per revolution. DRIVE_STATUS counters (late, lost, clamped) count
+since the drive started, modulo 65536 (the compensator adds up their differences);
+COMP_HEARTBEAT's (late, lost, errors) saturate at 65535 (:func:`encode` saturates any
+counter above it). DRIVE_INFO pages: 0 version, batch,
 sectors, rpm; 1..7 one float32 each (fs_hz, pes_lsb_track, dac_lsb, dac_full_scale,
 ref_lsb_track, ref_full_scale_track, track_pitch_m); 8..10 the preset name, 7 ASCII
 bytes each, NUL padded. Non-batch messages are the same in both layouts.

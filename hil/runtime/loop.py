@@ -118,6 +118,7 @@ class CompensatorLoop:
         #: scheduling jitter of these hosts is ~1 ms)
         self.stall_s = max(0.002, 4 * b / self.info.fs_hz)
         self.counters = LoopCounters()
+        self._status_raw: dict[str, int] | None = None  # the last DRIVE_STATUS counters on this link
         self.compensator: Compensator | None = None
         self.channel: Channel | None = None
         self.ramp = Ramp(n)
@@ -212,8 +213,14 @@ class CompensatorLoop:
         if isinstance(f, codec.DriveSync):
             return self._sync(int(f.sample_index))
         if isinstance(f, codec.DriveStatus):
-            self.counters.drive_status = {"drive_state": int(f.state), "drive_flags": int(f.flags),
-                                          "drive_late": f.late, "drive_lost": f.lost, "drive_clamped": f.clamped}
+            # late/lost/clamped count since the drive started, modulo 2^16: the totals grow by the differences
+            # from this link's previous DRIVE_STATUS (a saturating counter told nothing after 65535 late
+            # samples); the first one on a fresh link gives the drive's count, one after a reconnection none
+            raw = {"drive_late": int(f.late), "drive_lost": int(f.lost), "drive_clamped": int(f.clamped)}
+            old, base = self.counters.drive_status, self._status_raw or raw
+            totals = {k: old.get(k, 0 if old else v) + ((v - base[k]) & 0xFFFF) for k, v in raw.items()}
+            self._status_raw = raw
+            self.counters.drive_status = {"drive_state": int(f.state), "drive_flags": int(f.flags), **totals}
             self.counters.drive_rejected_revolutions += codec.StatusFlags.REJECTED in f.flags
             self.status_sample = self.pes_next or 0
             if self.compensator is not None and f.state != codec.DriveState.ENGAGED:
