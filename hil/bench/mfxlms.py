@@ -251,7 +251,8 @@ def _mfxlms_leg(preset: str, plants: int, revolutions: int, harmonics: str | Non
         result["compare"] = comparisons
     if p.plant_variation_pct:
         phase = _plant_phase(p, plants, k)
-        identified = [_identify(preset, nominal, harmonics, i, seed, p) for i in range(min(identify, plants))]
+        selected = tuple(int(x) for x in k)
+        identified = [_identify(preset, nominal, selected, i, seed, p) for i in range(min(identify, plants))]
         figures["phase_nominal"], figures["phase_identified"] = phase, np.array(identified).reshape(-1, k.size)
         result["phase_mismatch_deg"] = {
             "nominal_max": round(float(np.abs(phase).max()), 2),
@@ -274,7 +275,7 @@ def _parameters_settled(theta: np.ndarray) -> int | None:
     return next((r for r in range(ok.size) if ok[r:].all()), None)
 
 
-def _identify(preset: str, nominal: DriveModel, harmonics: str, plant: int, seed: int, p) -> np.ndarray:
+def _identify(preset: str, nominal: DriveModel, harmonics: tuple[int, ...], plant: int, seed: int, p) -> np.ndarray:
     """Phase [deg] of the true G against the identified G_hat after the initialisation period (Fig. 8, after)."""
     holder: list = []
 
