@@ -349,19 +349,21 @@ class Commissioning:
         known = estimate.beta_hi < 1e11
         nominal = FrequencyResponse(estimate.harmonics[known], estimate.values[known], estimate.sectors,
                                     estimate.fs_hz, estimate.channel)
-        unc_known = np.minimum(estimate.relative_uncertainty[known], 1.0)  # beyond 1: within the noise
+        unc_known = estimate.relative_uncertainty[known]
         mag = np.interp(f, nominal.freq_hz, np.abs(nominal.values))
         unc = np.interp(f, nominal.freq_hz, unc_known)
         # the budget is checked on the upper bound of |H| (where the estimate is unsure, the drive may
-        # answer more than it says); the averaging needed is counted on the estimate itself
+        # answer more than it says); the averaging needed is counted on its lower bound
         upper = FrequencyResponse(nominal.harmonics, nominal.values * (1 + unc_known), nominal.sectors,
                                   nominal.fs_hz, nominal.channel)
         estimate = upper
-        # equal signal-to-noise at every line, at that bound: PES lines shaped like the baseline's noise, which
-        # for a given PES power makes the worst line's error smallest (a line near the sensitivity peak
-        # carries several times the noise of one far above it)
+        # equal signal-to-noise at every line: PES lines shaped like the baseline's noise, which for a given
+        # PES power makes the worst line's error smallest (a line near the sensitivity peak carries several
+        # times the noise of one far above it); on the estimate where it is known (relative uncertainty
+        # below 1), on its upper bound where the line was within the noise
         noise = self._line_noise(f, period)  # std of one period's DFT line of the PES noise, per line
-        lines = noise / np.maximum(mag, 1e-12 * mag.max())
+        shaped_on = np.where(unc < 1, mag, mag * (1 + unc))
+        lines = noise / np.maximum(shaped_on, 1e-12 * shaped_on.max())
         full = self.amplitude * self.info.full_scale(channel)
         probe = SensitivityMeasurement(self.info, self.lookahead, channel, harmonics, amplitude=full,
                                        revolutions=2, settle=1, lines=lines, period=period)
