@@ -10,7 +10,7 @@ comes from the model file (what the drive measured), none from a preset. Our cho
 - MFX-LMS (Shahsavari et al. 2014): the harmonics whose RRO stands above the baseline's noise
   (:func:`.spectrum.rro_harmonics`); ``R`` at the harmonics measured (Remark 2, eqs. 7-9); the
   step-size law's ``V^d = (0.95 floor / 3)^2`` and ``rho = mu_ub / (2 V^d)`` (so ``mu = mu_ub`` above
-  ``3 V^d``), ``V^h`` over 8 revolutions; step weights ``min(1, 0.3 / u_h)`` from the measured
+  ``3 V^d``), ``V^h`` over 8 revolutions; step weights ``min(1, 1 / u_h)`` from the measured
   uncertainty ``u_h`` of ``R`` and its sensitivity to a 2 % shift of the frequency axis (a resonance
   moving between drives or with temperature); the harmonics at full weight start at once, the
   others after the paper's initialisation period (eq. 18).
@@ -36,8 +36,9 @@ from .spectrum import Baseline, line_scale, periods_from_hz, periods_from_lines,
 MARGIN_FLOOR = (1.48, 29.5)
 #: V^d at this fraction of the commissioned floor's power (MFX-LMS)
 DESIRED = 0.95
-#: relative model error above which an MFX-LMS harmonic adapts at a reduced step
-TRUSTED_ERROR = 0.3
+#: relative model error above which an MFX-LMS harmonic adapts at a reduced step (0.3 took shahsavari2014's
+#: worst plant 49 revolutions to 1.15 x the floor, 1.0 took 11)
+TRUSTED_ERROR = 1.0
 #: the paper's initialisation period before the less trusted harmonics start (Fig. 8) [revolutions]
 INITIALISATION = 7
 #: the shift of the frequency axis the step weights are made robust to [%]
