@@ -219,8 +219,11 @@ class Commissioning:
             self._advance()
         except LostPesError as exc:
             self._redone += 1
+            need = self.step.end - self.step.start  # the schedule's length, the fade to zero included
             if self._redone > REDO:
                 self.error = f"{self.stage}: {exc} ({REDO} times)"
+            elif self.samples + need > self.budget.seconds * self.info.fs_hz:
+                self.error = f"{self.stage}: {exc}; no drive time left to run it again"
             else:
                 self.step.restore({})  # the same measurement again, from the next boundary it sees
         except (CommissioningError, IdentificationError, ParameterError) as exc:
@@ -338,7 +341,7 @@ class Commissioning:
         if channel not in self._allotment:
             left = self.budget.seconds * self.info.fs_hz - self.samples
             waiting = sum(1 for c in self._order if f"{'s' if c is Channel.REF else 'r'}_grid" not in self.responses)
-            self._allotment[channel] = 0.95 * left / max(waiting, 1)
+            self._allotment[channel] = 0.9 * left / max(waiting, 1)
         return self._allotment[channel] * STAGE_SHARES[stage]
 
     def _sized(self, channel: Channel, estimate: FrequencyResponse, harmonics: np.ndarray, period: int,
@@ -383,7 +386,10 @@ class Commissioning:
         excitations, settle = 4, 1
         revolutions = max(2, -(-pairs // excitations))
         # the schedule takes (2 excitations (settle + revolutions) + 1) periods
-        fit = (self._allotted(channel, stage) / period - 1 - 2 * excitations * settle) // (2 * excitations)
+        # within the stage's share, and within 90 % of what is really left (the transitions between steps
+        # take drive time too: untuned-b ran out of its 120 s in its last stage)
+        left = 0.9 * (self.budget.seconds * self.info.fs_hz - self.samples)
+        fit = (min(self._allotted(channel, stage), left) / period - 1 - 2 * excitations * settle) // (2 * excitations)
         revolutions = int(min(revolutions, max(2, fit)))
         best = (np.inf, None)
         for _ in range(8):  # the wire's rounding changes the excitation: check the one that will be sent
