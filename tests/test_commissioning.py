@@ -228,3 +228,26 @@ def test_a_measurement_whose_pes_was_lost_is_run_again_then_refused():
         if attempt < 2:
             assert plan.error is None and plan.step is step and step.start is None  # restarted
     assert plan.finished and "complete revolution pairs" in plan.error and "(2 times)" in plan.error
+
+
+def test_mfxlms_design_keeps_the_cancelling_injection_within_the_drive_limit():
+    # untuned-b: flat RRO to N/2 and a small R far above the bandwidth; cancelling every line above the
+    # noise would take a DAC injection beyond the drive's limit (clipped, the adaptation wound up: PES
+    # 3-sigma 14 % -> 187 %). The design keeps the cheapest lines whose injection (computed independently
+    # here from the model's RRO and R) peaks within INJECTION_SHARE of the full scale
+    from hil.algorithms.design import INJECTION_SHARE, baseline_of, design_mfxlms
+    from hil.algorithms.spectrum import rro_harmonics
+    from hil.bench.truth import truth_model
+
+    model = truth_model("untuned-b", seed=1, revolutions=64)
+    info, n = model.info, model.info.sectors
+    design = design_mfxlms(model, info, n)
+    kept = np.array(design["harmonics"])
+    above_noise = rro_harmonics(baseline_of(model))
+    assert 0 < kept.size < above_noise.size and set(kept) <= set(above_noise)
+    spectrum = np.zeros(n // 2 + 1, dtype=complex)
+    spectrum[kept] = np.fft.rfft(model.rro)[kept] / model.process_sensitivity(kept * info.fs_hz / n)
+    peak = np.max(np.abs(np.fft.irfft(spectrum, n)))
+    assert peak <= INJECTION_SHARE * info.full_scale(Channel.DAC)
+    # and the limit is used, not a small part of it (the list ends where the next line would cross it)
+    assert peak > 0.5 * INJECTION_SHARE * info.full_scale(Channel.DAC)

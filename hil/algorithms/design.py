@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.core import DriveInfo, ParameterError
+from hil.core import Channel, DriveInfo, ParameterError
 from hil.model.drive_model import DriveModelFile
 
 from .repetitive import loop_margins, margin_grid
@@ -39,6 +39,8 @@ DESIRED = 0.95
 #: relative model error above which an MFX-LMS harmonic adapts at a reduced step (0.3 took shahsavari2014's
 #: worst plant 49 revolutions to 1.15 x the floor, 1.0 took 11)
 TRUSTED_ERROR = 1.0
+#: share of the DAC full scale the cancelling lines of MFX-LMS may add up to
+INJECTION_SHARE = 0.8
 #: the paper's initialisation period before the less trusted harmonics start (Fig. 8) [revolutions]
 INITIALISATION = 7
 #: the shift of the frequency axis the step weights are made robust to [%]
@@ -71,12 +73,37 @@ def baseline_of(model: DriveModelFile) -> Baseline:
                     int(model.commissioning.get("baseline_revolutions", 2)))
 
 
+def affordable_harmonics(model: DriveModelFile, info: DriveInfo, harmonics: np.ndarray) -> np.ndarray:
+    """The harmonics whose cancelling DAC injection fits the drive's injection limit, cheapest first (ours).
+
+    Cancelling the baseline's RRO line ``X_k`` at the PES takes the DAC line ``X_k / R_k``; where ``R`` is
+    small (far above the bandwidth) that can exceed the injection limit, and a clipped injection winds the
+    adaptation up (untuned-b, flat RRO to N/2: PES 3-sigma 14 % -> 187 % within 30 revolutions). The
+    harmonics are taken in order of ``|X_k / R_k|`` while the peak of the injection they make together
+    (one revolution, computed) stays within ``INJECTION_SHARE`` of the DAC full scale.
+    """
+    n = info.sectors
+    k = np.asarray(harmonics)
+    lines = np.fft.rfft(model.rro)[k] / model.process_sensitivity(k * info.fs_hz / n)
+    order = np.argsort(np.abs(lines))
+    limit = INJECTION_SHARE * info.full_scale(Channel.DAC)
+    spectrum = np.zeros(n // 2 + 1, dtype=complex)
+    kept = 0
+    for i, j in enumerate(order):
+        spectrum[k[j]] = lines[j]
+        if np.max(np.abs(np.fft.irfft(spectrum, n))) > limit:
+            break
+        kept = i + 1
+    return np.sort(k[order[:kept]])
+
+
 def design_mfxlms(model: DriveModelFile, info: DriveInfo, lookahead: int) -> dict[str, Any]:
     """``MfxLmsCompensator`` arguments from the baseline's RRO, the measured ``R`` and the floor."""
     harmonics = rro_harmonics(baseline_of(model))
     if harmonics.size == 0:
         raise ParameterError("harmonics", "none above the noise", "an RRO line above the baseline's noise: "
                              "nothing to cancel (commission again with more baseline revolutions?)")
+    harmonics = affordable_harmonics(model, info, harmonics)
     weights = np.minimum(1.0, TRUSTED_ERROR / np.maximum(r_uncertainty(model, harmonics), 1e-12))
     trusted, later = harmonics[weights >= 1], harmonics[weights < 1]
     groups = [g for g in ({"harmonics": trusted.tolist(), "start_revolution": 0},
