@@ -398,18 +398,6 @@ def _zenoh_message(exc: BaseException) -> str:
     return text.split("  at ")[0].split(" at /")[0].strip()
 
 
-def _check_preset(preset: str | None) -> None:
-    if preset is None:
-        return
-    from firmware_sim.preset import PresetError, load_preset
-
-    try:
-        load_preset(preset)
-    except PresetError as exc:
-        raise UsageError("--preset", preset, "a shipped preset name or a path to a preset .toml file",
-                         str(exc)) from None
-
-
 def _check_run(args: argparse.Namespace) -> None:
     params = _json_object(args.params)
     if params and args.method is None:
@@ -462,8 +450,10 @@ def _check(args: argparse.Namespace) -> None:
 
         if not Path(args.run).is_dir():
             raise UsageError("RUN", args.run, "a run directory recorded by hil run --record-dir", "no such directory")
-    elif cmd == "demo" or cmd.startswith("bench"):
-        _check_preset(getattr(args, "preset", None))
+    elif (cmd == "demo" or cmd.startswith("bench")) and getattr(args, "preset", None) is not None:
+        from hil.bench.harness import check_preset  # the emulated drive's presets: the benches' business
+
+        check_preset(args.preset)
 
 
 def _prog(argv: list[str]) -> str:

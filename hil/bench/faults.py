@@ -773,14 +773,16 @@ def bench_faults(seconds_budget: float = 180.0, soak_minutes: float | None = Non
                 soaked = soak(url, soak_minutes, workdir)
         fuzzed = None
         if fuzz:
+            from .fuzz import run_fuzz
+
             try:
-                from .fuzz import run_fuzz
-            except ImportError as exc:  # hypothesis comes with the [test] extra
-                fuzzed = {"skipped": f"{exc}: pip install -e '.[test]' for the fuzz leg, or --fuzz 0"}
-            else:
                 with drive_process(PRESET, seed=SEED, extra=DRIVE_EXTRA) as (_, url):
                     with running_service(url) as svc:
                         fuzzed = run_fuzz(fuzz, service=svc)
+            except ModuleNotFoundError as exc:  # hypothesis comes with the [test] extra
+                if exc.name != "hypothesis":
+                    raise
+                fuzzed = {"skipped": f"{exc}; or --fuzz 0"}
     ok = [r for r in rows if "error" not in r]
     return {
         "faults_injected": sum(r["injected"] for r in ok),

@@ -17,18 +17,24 @@ import time
 import tomllib
 from typing import Any
 
-try:
-    from hypothesis import HealthCheck, given, settings
-    from hypothesis import strategies as st
-except ModuleNotFoundError as exc:  # a test library: in the [test] extra, not a dependency of the product
-    raise ModuleNotFoundError(f"hil.bench.fuzz needs hypothesis ({exc}): pip install -e '.[test]' "
-                              "(or pip install hypothesis)", name="hypothesis") from exc
-
 from firmware_sim.drive import drive_info
 from firmware_sim.preset import PRESET_DIR, Preset, PresetError, load_preset, parse_preset
 from hil.commands.protocol import VERBS, Command, CommandError, parse_command
 from hil.core import Channel
 from hil.protocol import codec
+
+
+def _hypothesis() -> Any:
+    """The hypothesis package, imported when a strategy or property is first built: a test library, in the
+    [test] extra, not a dependency of the product (the checks here need none of it)."""
+    try:
+        import hypothesis as h
+        import hypothesis.strategies  # noqa: F401 - h.strategies
+    except ModuleNotFoundError as exc:
+        raise ModuleNotFoundError(f"the fuzz properties need hypothesis ({exc}): pip install -e '.[test]' "
+                                  "(or pip install hypothesis)", name="hypothesis") from exc
+    return h
+
 
 # ---- frames -----------------------------------------------------------------------------------------
 _INFO = drive_info(load_preset("graham2006"))
@@ -49,8 +55,8 @@ _FRAME_TYPES = (codec.PesBatch, codec.InjectionBatch, codec.Engage, codec.Engage
 _CLASSIC_BATCH = {codec.layout(False)[1], *codec.layout(False)[2].values()}
 
 
-@st.composite
 def _mutated_frame(draw) -> tuple[int, bytes]:
+    st = _hypothesis().strategies
     arb, data = draw(st.sampled_from(_VALID))
     raw = bytearray(data)
     for _ in range(draw(st.integers(0, 4))):
@@ -67,10 +73,11 @@ def _mutated_frame(draw) -> tuple[int, bytes]:
     return arb, bytes(raw)
 
 
-def frames() -> st.SearchStrategy:
+def frames() -> Any:
     """``(arbitration_id, payload)``: valid frames mutated, arbitrary bytes, and values of the wrong type."""
+    st = _hypothesis().strategies
     odd = st.one_of(st.none(), st.text(max_size=8), st.floats(), st.lists(st.integers(0, 255), max_size=8))
-    return st.one_of(_mutated_frame(),
+    return st.one_of(st.composite(_mutated_frame)(),
                      st.tuples(st.integers(-1, 0x900), st.binary(max_size=72)),
                      st.tuples(st.one_of(st.integers(), odd), st.one_of(st.binary(max_size=72), odd)))
 
@@ -88,22 +95,28 @@ def check_decode(arb: Any, data: Any) -> None:
 
 
 # ---- commands ---------------------------------------------------------------------------------------
-_json = st.recursive(st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=12),
-                     lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner,
-                                                                                 max_size=4), max_leaves=12)
 _PARAM_NAMES = ("method", "gamma", "m", "step_size", "revolutions", "settle", "target_3sigma", "restart_3sigma",
                 "harmonics", "bandwidth_hz", "min_magnitude", "excitation_amplitude", "averaging", "restore",
                 "name", "response", "identification_revolutions")
 _METHODS = ("ilc", "mfxlms", "arc", "zero", "")
 
 
-def _params() -> st.SearchStrategy:
-    value = st.one_of(_json, st.sampled_from(_METHODS), st.floats(-3, 3), st.integers(-3, 200))
+def _json() -> Any:
+    st = _hypothesis().strategies
+    return st.recursive(st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=12),
+                        lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner,
+                                                                                    max_size=4), max_leaves=12)
+
+
+def _params() -> Any:
+    st = _hypothesis().strategies
+    value = st.one_of(_json(), st.sampled_from(_METHODS), st.floats(-3, 3), st.integers(-3, 200))
     return st.dictionaries(st.one_of(st.sampled_from(_PARAM_NAMES), st.text(max_size=8)), value, max_size=5)
 
 
-def commands() -> st.SearchStrategy:
+def commands() -> Any:
     """``(verb, payload)`` as a command queryable receives them."""
+    st = _hypothesis().strategies
     verbs = st.one_of(st.sampled_from(VERBS), st.text(max_size=10))
     payloads = st.one_of(st.none(), st.binary(max_size=64), st.text(max_size=64),
                          _params().map(lambda p: json.dumps(p).encode()),
@@ -121,10 +134,11 @@ def check_parse_command(verb: Any, payload: Any) -> None:
     assert isinstance(cmd, Command) and cmd.verb in VERBS and isinstance(cmd.params, dict)
 
 
-def requests() -> st.SearchStrategy:
+def requests() -> Any:
     """``(verb, params)`` handed to :meth:`Service.request`, valid or not."""
+    st = _hypothesis().strategies
     verbs = st.one_of(st.sampled_from(VERBS), st.sampled_from(("jump", "__init__", "", "START")))
-    return st.tuples(verbs, st.one_of(_params(), st.none(), _json))
+    return st.tuples(verbs, st.one_of(_params(), st.none(), _json()))
 
 
 def _service_state(svc) -> tuple:
@@ -152,9 +166,13 @@ def check_request(svc, verb: Any, params: Any) -> dict:
 # ---- presets ----------------------------------------------------------------------------------------
 _TABLES = [json.dumps(tomllib.loads(p.read_text())) for p in sorted(PRESET_DIR.glob("*.toml"))]
 _FIELD = re.compile(r"^(unknown preset|[A-Za-z_][\w.\[\]]*\s*[:=])")
-_toml = st.recursive(st.booleans() | st.integers(-10**12, 10**12) | st.floats() | st.text(max_size=8),
-                     lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=8), inner,
-                                                                                 max_size=3), max_leaves=8)
+
+
+def _toml() -> Any:
+    st = _hypothesis().strategies
+    return st.recursive(st.booleans() | st.integers(-10**12, 10**12) | st.floats() | st.text(max_size=8),
+                        lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=8), inner,
+                                                                                    max_size=3), max_leaves=8)
 
 
 def _paths(node: Any, prefix: tuple = ()) -> list[tuple]:
@@ -168,9 +186,13 @@ def _paths(node: Any, prefix: tuple = ()) -> list[tuple]:
     return out
 
 
-@st.composite
-def presets(draw) -> dict:
+def presets() -> Any:
     """A shipped preset's table with 1-4 mutations: a value replaced, a key deleted or added."""
+    return _hypothesis().strategies.composite(_mutated_preset)()
+
+
+def _mutated_preset(draw) -> dict:
+    st = _hypothesis().strategies
     table = json.loads(draw(st.sampled_from(_TABLES)))  # a fresh copy
     for _ in range(draw(st.integers(1, 4))):
         path = draw(st.sampled_from(_paths(table)))
@@ -181,11 +203,11 @@ def presets(draw) -> dict:
         for key in path[:-1]:
             parent = parent[key]
         if op == "replace":
-            parent[path[-1]] = draw(st.one_of(_toml, st.floats(allow_nan=True, allow_infinity=True)))
+            parent[path[-1]] = draw(st.one_of(_toml(), st.floats(allow_nan=True, allow_infinity=True)))
         elif op == "delete":
             del parent[path[-1]]
         elif isinstance(parent, dict):
-            parent[draw(st.text(max_size=8))] = draw(_toml)
+            parent[draw(st.text(max_size=8))] = draw(_toml())
     return table
 
 
@@ -202,10 +224,12 @@ def check_preset(table: dict) -> None:
 
 
 # ---- runners ----------------------------------------------------------------------------------------
-def property_of(check, strategy: st.SearchStrategy, examples: int):
+def property_of(check, strategy: Any, examples: int):
     """A hypothesis test running ``check(*args)`` on ``examples`` draws of ``strategy`` (tuples)."""
-    @settings(max_examples=examples, deadline=None, database=None, suppress_health_check=list(HealthCheck))
-    @given(strategy)
+    h = _hypothesis()
+
+    @h.settings(max_examples=examples, deadline=None, database=None, suppress_health_check=list(h.HealthCheck))
+    @h.given(strategy)
     def prop(args):
         check(*args)
 

@@ -22,6 +22,18 @@ if TYPE_CHECKING:
 READY_TIMEOUT_S = 180.0
 
 
+def check_preset(preset: str) -> None:
+    """A shipped preset name or a readable, valid preset file; else :class:`ParameterError` naming ``--preset``."""
+    from firmware_sim.preset import PresetError, load_preset
+    from hil.core import ParameterError
+
+    try:
+        load_preset(preset)
+    except PresetError as exc:
+        raise ParameterError("--preset", preset, f"a shipped preset name or a path to a preset .toml file "
+                             f"({exc})") from None
+
+
 def readline(proc: subprocess.Popen, timeout: float = READY_TIMEOUT_S) -> str:
     """One line of ``proc``'s stdout (text mode); ``""`` at its end; :class:`TimeoutError` after ``timeout`` s.
 
