@@ -27,24 +27,23 @@ def until(predicate: Callable[[], object], timeout: float = TIMEOUT_S, interval:
     return bool(predicate())
 
 
-def _matching(entity) -> bool:
-    status = entity.matching_status  # a MatchingStatus (its stub in 1.5 says bool)
-    return bool(getattr(status, "matching", status))
+def _matched(entity, timeout: float) -> bool:
+    """``entity`` (a publisher or querier) sees a match within ``timeout``; undeclared after."""
+    def matching() -> bool:
+        status = entity.matching_status  # a MatchingStatus (its stub in 1.5 says bool)
+        return bool(getattr(status, "matching", status))
+
+    try:
+        return until(matching, timeout)
+    finally:
+        entity.undeclare()
 
 
 def subscribed(session: zenoh.Session, key_expr: str, timeout: float = TIMEOUT_S) -> bool:
     """Some subscriber matches a put on ``key_expr`` from ``session`` (its declaration has propagated)."""
-    publisher = session.declare_publisher(key_expr)
-    try:
-        return until(lambda: _matching(publisher), timeout)
-    finally:
-        publisher.undeclare()
+    return _matched(session.declare_publisher(key_expr), timeout)
 
 
 def answering(session: zenoh.Session, key_expr: str, timeout: float = TIMEOUT_S) -> bool:
     """Some queryable matches a query on ``key_expr`` from ``session`` (its declaration has propagated)."""
-    querier = session.declare_querier(key_expr)
-    try:
-        return until(lambda: _matching(querier), timeout)
-    finally:
-        querier.undeclare()
+    return _matched(session.declare_querier(key_expr), timeout)

@@ -33,7 +33,13 @@ from hil.model.rational import fit_path
 from hil.model.response import FrequencyResponse, all_harmonics
 
 from .base import Compensator, Injection
-from .identification import IdentificationError, LostPesError, SensitivityMeasurement, next_boundary
+from .identification import (
+    NO_ESTIMATE,
+    IdentificationError,
+    LostPesError,
+    SensitivityMeasurement,
+    next_boundary,
+)
 from .spectrum import baseline_statistics, detect_lines, rro_changed
 
 #: the fit grid is this many times finer than the rotation harmonics
@@ -62,6 +68,11 @@ STAGE_SHARES = {"first": 0.2, "refine": 0.45, "grid": 0.35}
 REDO = 2
 #: baselines recorded again when the RRO changed within one, before commissioning gives up
 BASELINE_TRIES = 2
+
+
+def _key(channel: Channel) -> str:
+    """The model file's name for a channel's path: ``s`` (REF, the sensitivity) or ``r`` (DAC)."""
+    return "s" if channel is Channel.REF else "r"
 
 
 class CommissioningError(HilError, RuntimeError):
@@ -259,7 +270,7 @@ class Commissioning:
             self._next_probe(self._order[0])
             return
         channel = step.channel
-        key = "s" if channel is Channel.REF else "r"
+        key = _key(channel)
         if self.stage.startswith("probe"):
             try:
                 measured = step.result()
@@ -285,7 +296,7 @@ class Commissioning:
                                                    GRID * self.info.sectors, GRID_LINE_ERROR, "grid"))
             return
         self.responses[f"{key}_grid"] = step.result()
-        rest = [c for c in self._order if f"{'s' if c is Channel.REF else 'r'}_grid" not in self.responses]
+        rest = [c for c in self._order if f"{_key(c)}_grid" not in self.responses]
         if rest:
             self._next_probe(rest[0])
         else:
@@ -340,7 +351,7 @@ class Commissioning:
         what was left of the budget's time when the channel's first sized stage began."""
         if channel not in self._allotment:
             left = self.budget.seconds * self.info.fs_hz - self.samples
-            waiting = sum(1 for c in self._order if f"{'s' if c is Channel.REF else 'r'}_grid" not in self.responses)
+            waiting = sum(1 for c in self._order if f"{_key(c)}_grid" not in self.responses)
             self._allotment[channel] = 0.9 * left / max(waiting, 1)
         return self._allotment[channel] * STAGE_SHARES[stage]
 
@@ -349,7 +360,7 @@ class Commissioning:
         """A shaped multisine at the amplitude the budget allows, averaged long enough for ``line_error``."""
         f = harmonics * self.info.fs_hz / period
         # lines without two estimates carry no information: their neighbours' is interpolated instead
-        known = estimate.beta_hi < 1e11
+        known = estimate.beta_hi < NO_ESTIMATE
         nominal = FrequencyResponse(estimate.harmonics[known], estimate.values[known], estimate.sectors,
                                     estimate.fs_hz, estimate.channel)
         unc_known = estimate.relative_uncertainty[known]

@@ -85,6 +85,8 @@ def shaped_lines(response: FrequencyResponse) -> np.ndarray:
     return (1 + response.relative_uncertainty) / np.abs(response.values)
 
 
+#: the relative bound of a line without two estimates (no information; also the cap of any line's bound)
+NO_ESTIMATE = 1e12
 #: the cross-fade between blocks lasts 1/FADE of the first settle revolution (ours)
 FADE = 2
 
@@ -271,9 +273,9 @@ class SensitivityMeasurement(Compensator):
         rel = per_rev / np.where(value == 0, 1e-300, value)
         sem = self.n_sigma / np.sqrt(np.maximum(count, 1))
         with np.errstate(invalid="ignore"):
-            spread_mag = np.nan_to_num(np.nanstd(np.abs(rel), axis=0, ddof=1), nan=1e12)
+            spread_mag = np.nan_to_num(np.nanstd(np.abs(rel), axis=0, ddof=1), nan=NO_ESTIMATE)
             spread_phase = np.nan_to_num(np.nanstd(np.angle(rel), axis=0, ddof=1), nan=np.pi)
-        beta = np.where(count < 2, 1e12, np.minimum(sem * spread_mag, 1e12))
+        beta = np.where(count < 2, NO_ESTIMATE, np.minimum(sem * spread_mag, NO_ESTIMATE))
         phi = np.where(deaf, np.pi, np.minimum(sem * spread_phase, np.pi))
         if np.all(beta >= 1):
             raise IdentificationError(f"response indistinguishable from noise at every harmonic (relative "

@@ -50,7 +50,7 @@ from hil.core import ParameterError
 from hil.runtime.loop import LinkFault
 
 from .harness import drive_process, lockstep_run, serve_tail
-from .product import bench_model
+from .product import bench_model, oracle_comparison
 from .truth import truth_model
 
 PERIODS = {"one_period": (78,), "two_period": (78, 134), "three_period": (78, 134, 23)}
@@ -238,9 +238,7 @@ def bench_arc(preset: str = "perez2008", seconds: float = 10.0, lookahead: int =
     if "final_pes_3sigma_pct" in result.get("oracle", {}):
         result["oracle_final_pes_3sigma_pct"] = result["oracle"]["final_pes_3sigma_pct"]
         if "final_pes_3sigma_pct" in result:  # same drive, seed and revolutions: directly comparable
-            result["final_over_oracle"] = round(result["final_pes_3sigma_pct"]
-                                                / result["oracle_final_pes_3sigma_pct"], 4)
-            result["within_3pct_of_oracle"] = bool(result["final_over_oracle"] <= 1.03)
+            result.update(oracle_comparison(result["final_pes_3sigma_pct"], result["oracle_final_pes_3sigma_pct"]))
     if not rows and not locations and not realtime_seconds:
         return result
     designs = {col: arc(periods)(info, lookahead).design for col, periods in PERIODS.items()}

@@ -38,7 +38,7 @@ from hil.protocol.link import Link
 from hil.runtime.loop import CompensatorLoop
 
 from .harness import drive_process
-from .product import bench_model
+from .product import bench_model, oracle_comparison
 
 SETTLE_REVOLUTIONS = 2  # revolutions skipped after engaging
 TARGET_ITERATION = 4  # the targets are read after this many iterations
@@ -99,8 +99,7 @@ def bench_ilc(preset: str = "graham2006", iterations: int = 6, seed: int = 1, pl
         result["oracle_final_over_floor"] = truth["final_over_floor"]
         # the two legs end at different drive revolutions (commissioning takes drive time): each is
         # judged against its own floor over its own revolutions, and the ratios are compared
-        result["final_over_oracle"] = round(result["final_over_floor"] / truth["final_over_floor"], 4)
-        result["within_3pct_of_oracle"] = bool(result["final_over_oracle"] <= 1.03)
+        result.update(oracle_comparison(result["final_over_floor"], truth["final_over_floor"]))
     return result
 
 

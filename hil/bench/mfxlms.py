@@ -43,7 +43,7 @@ from hil.algorithms.stats import three_sigma_pct
 from hil.runtime.loop import LinkFault
 
 from .harness import drive_process, lockstep_run
-from .product import bench_model
+from .product import bench_model, oracle_comparison
 
 TARGET = 1.15  # worst plant's 3-sigma over its floor (the target)
 SETTLE = 30  # revolutions allowed to reach TARGET, from the start and from the profile switch
@@ -107,8 +107,7 @@ def bench_mfxlms(preset: str = "shahsavari2014", plants: int = 50, revolutions: 
             result[f"oracle_{key}"] = truth[key]
         result["oracle_design"] = truth["design"]
         # both legs run the same plants, seeds and revolutions: their PES compares directly
-        result["final_over_oracle"] = _r4(result["final_pes_3sigma_pct"] / truth["final_pes_3sigma_pct"])
-        result["within_3pct_of_oracle"] = bool(result["final_over_oracle"] <= 1.03)
+        result.update(oracle_comparison(result["final_pes_3sigma_pct"], truth["final_pes_3sigma_pct"]))
     return result
 
 

@@ -18,6 +18,14 @@ from hil.model.drive_model import DriveModelFile
 
 #: where a method bench's drive model comes from
 MODEL_SOURCES = ("commission", "truth")
+#: a method designed from the commissioned model ends within this of the oracle's (the issue's 3 %)
+ORACLE_TOLERANCE = 1.03
+
+
+def oracle_comparison(ours: float, oracle: float) -> dict[str, Any]:
+    """``final_over_oracle`` and ``within_3pct_of_oracle`` of a figure where lower is better."""
+    ratio = ours / oracle
+    return {"final_over_oracle": round(ratio, 4), "within_3pct_of_oracle": bool(ratio <= ORACLE_TOLERANCE)}
 
 
 def commission_over(url: str, params: dict[str, Any] | None = None,
