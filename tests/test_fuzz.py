@@ -54,6 +54,24 @@ def test_preset_loader_names_the_bad_field(mutate, field):
         parse_preset(table)
 
 
+@pytest.mark.parametrize("where", ["modes", "notches", "periodic", "rro"])
+def test_check_preset_finds_a_nan_anywhere_in_a_parsed_preset(monkeypatch, where):
+    # the check must not pass what a parser let through: a NaN deep in a mode, notch, periodic line or
+    # RRO table (not only the preset's top-level numbers) fails it, naming where
+    import dataclasses
+    import json
+
+    good = next(p for p in map(parse_preset, map(json.loads, fuzz._TABLES)) if getattr(p, where))
+    inner = getattr(good, where)
+    first = inner[0] if isinstance(inner, tuple) else inner
+    name = next(f.name for f in dataclasses.fields(first) if isinstance(getattr(first, f.name), float))
+    bad_first = dataclasses.replace(first, **{name: math.nan})
+    bad = dataclasses.replace(good, **{where: (bad_first, *inner[1:]) if isinstance(inner, tuple) else bad_first})
+    monkeypatch.setattr(fuzz, "parse_preset", lambda table: bad)
+    with pytest.raises(AssertionError, match=f"preset.{where}"):
+        fuzz.check_preset({})
+
+
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
     with drive_process(faults.PRESET, seed=faults.SEED, extra=faults.DRIVE_EXTRA) as (_, url), \

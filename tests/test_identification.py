@@ -18,10 +18,12 @@ from firmware_sim.drive import drive_info as firmware_drive_info
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
 from hil.algorithms.identification import (
+    NO_ESTIMATE,
     IdentificationError,
     SensitivityMeasurement,
     ShapedMeasurement,
     multisine,
+    pooled,
     shaped_lines,
 )
 from hil.core import Channel, DriveInfo, ParameterError
@@ -367,3 +369,29 @@ def test_answer_sigma_is_the_excitations_pes_and_bounds_it_in_noise():
     assert noisy.answer_sigma() == pytest.approx(np.sqrt(power + 0.008 ** 2 / 4), rel=0.15)
     # an unfinished measurement has no answer yet
     assert np.isnan(SensitivityMeasurement(drive_info(), LOOKAHEAD).answer_sigma())
+
+
+def test_pooled_is_the_inverse_variance_mean_of_two_measurements():
+    # independent computation: two estimates of one line with standard errors s1, s2 pool to
+    # (v1/s1^2 + v2/s2^2) / (1/s1^2 + 1/s2^2) with standard error (1/s1^2 + 1/s2^2)^-1/2
+    h = np.array([1, 2, 3, 4])
+    v1 = np.array([1.0 + 0.5j, 0.8, -0.2j, 2.0])
+    b1 = np.array([0.3, 0.1, NO_ESTIMATE, 0.05])
+    base = FrequencyResponse(h, v1, 16, 1000.0, Channel.DAC, b1, b1, np.array([0.3, 0.1, np.pi, 0.05]), 8)
+    v2 = np.array([1.1 + 0.4j, 0.3j])
+    b2 = np.array([0.1, 0.2])
+    extra = FrequencyResponse(np.array([1, 3]), v2, 16, 1000.0, Channel.DAC, b2, b2, np.array([0.1, 0.2]), 6)
+    out = pooled(base, extra)
+    s1, s2 = 0.3 * abs(v1[0]), 0.1 * abs(v2[0])
+    expect = (v1[0] / s1 ** 2 + v2[0] / s2 ** 2) / (1 / s1 ** 2 + 1 / s2 ** 2)
+    assert out.values[0] == pytest.approx(expect, rel=1e-12)
+    assert out.beta_hi[0] * abs(out.values[0]) == pytest.approx((1 / s1 ** 2 + 1 / s2 ** 2) ** -0.5, rel=1e-12)
+    assert out.phi[0] == pytest.approx((1 / 0.3 ** 2 + 1 / 0.1 ** 2) ** -0.5, rel=1e-12)
+    # a line without an estimate weighs nothing: the new one stands; lines not measured again are kept
+    assert out.values[2] == pytest.approx(v2[1]) and out.beta_hi[2] == pytest.approx(0.2)
+    assert out.phi[2] == pytest.approx(0.2)
+    np.testing.assert_array_equal(out.values[[1, 3]], v1[[1, 3]])
+    np.testing.assert_array_equal(out.beta_lo[[1, 3]], b1[[1, 3]])
+    assert out.revolutions == 14
+    with pytest.raises(ParameterError, match="extra.harmonics"):
+        pooled(base, FrequencyResponse(np.array([5]), np.array([1.0]), 16, 1000.0, Channel.DAC))

@@ -39,6 +39,7 @@ from .identification import (
     LostPesError,
     SensitivityMeasurement,
     next_boundary,
+    pooled,
 )
 from .spectrum import baseline_statistics, detect_lines, rro_changed
 
@@ -62,8 +63,9 @@ LIMIT_FRACTION = 0.6
 #: standard error is then about 1 / sqrt(2 x 1024) = 2 % for white noise
 WINDOW_SAMPLES = 1024
 PROBES = 8
-#: shares of a channel's time taken by its sized stages: the first shaped pass, its refinement, the grid
-STAGE_SHARES = {"first": 0.2, "refine": 0.45, "grid": 0.35}
+#: shares of a channel's time taken by its sized stages: the first shaped pass, its refinement, the lines
+#: the refinement left above LINE_ERROR measured again alone (pooled in), the grid
+STAGE_SHARES = {"first": 0.2, "refine": 0.35, "focus": 0.15, "grid": 0.3}
 #: measurements run again, in all, when their PES was lost (a link fault) before commissioning gives up
 REDO = 2
 #: baselines recorded again when the RRO changed within one, before commissioning gives up
@@ -185,6 +187,8 @@ class Commissioning:
         self._baseline_tries = 0
         self._redone = 0  # measurements run again after their PES was lost
         self._allotment: dict[Channel, float] = {}  # channel -> drive samples for its sized stages
+        self._phase = ""  # the sized stage running: first, refine, focus or grid
+        self._refined: FrequencyResponse | None = None  # the refinement, while its weak lines are measured again
         #: revolutions in the budget's 3-sigma window
         self.window = -(-WINDOW_SAMPLES // info.sectors)
         self._recent: list[np.ndarray] = []
@@ -281,19 +285,29 @@ class Commissioning:
             if measured is None or self._too_small(step, measured):
                 self._next_probe(channel, step, measured)
                 return
-            self._start(f"{key}_harmonics", self._sized(channel, measured, all_harmonics(self.info.sectors),
-                                                        self.info.sectors, LINE_ERROR, "first"))
+            self._start_sized(channel, measured, "first")
             return
-        if self.stage.endswith("_harmonics") and not self.stage.startswith("refine"):
+        if self._phase == "first":
             first = step.result()  # shaped by the probe, whose high lines may have been lost in the noise
-            self._start(f"refine_{key}_harmonics", self._sized(channel, first, all_harmonics(self.info.sectors),
-                                                               self.info.sectors, LINE_ERROR, "refine"))
+            self._start_sized(channel, first, "refine")
             return
-        if self.stage.endswith("_harmonics"):
-            self.responses[f"{key}_measured"] = step.result()
-            grid = np.arange(1, GRID * self.info.sectors // 2 + 1)
-            self._start(f"{key}_grid", self._sized(channel, step.result(), grid[grid % GRID != 0],
-                                                   GRID * self.info.sectors, GRID_LINE_ERROR, "grid"))
+        if self._phase == "refine":
+            refined = step.result()
+            weak = refined.relative_uncertainty > step.n_sigma * LINE_ERROR
+            if weak.any():  # the lines the shaping left short (a line within the noise was shaped on its bound)
+                self._refined = refined
+                self._start_sized(channel, refined, "focus", refined.harmonics[weak])
+            else:
+                self._start_sized(channel, refined, "grid")
+            return
+        if self._phase == "focus":
+            try:
+                measured = pooled(self._refined, step.result())
+            except LostPesError:
+                raise
+            except IdentificationError:  # the focused lines answered nothing usable: the refined ones stand
+                measured = self._refined
+            self._start_sized(channel, measured, "grid")
             return
         self.responses[f"{key}_grid"] = step.result()
         rest = [c for c in self._order if f"{_key(c)}_grid" not in self.responses]
@@ -301,6 +315,21 @@ class Commissioning:
             self._next_probe(rest[0])
         else:
             self._result = self._build()
+
+    def _start_sized(self, channel: Channel, estimate: FrequencyResponse, phase: str,
+                     harmonics: np.ndarray | None = None) -> None:
+        """Start ``phase`` of ``channel``'s sized stages (first, refine, focus, grid), shaped on ``estimate``."""
+        key, n = _key(channel), self.info.sectors
+        self._phase = phase
+        if phase == "grid":
+            self.responses[f"{key}_measured"] = estimate
+            grid = np.arange(1, GRID * n // 2 + 1)
+            self._start(f"{key}_grid", self._sized(channel, estimate, grid[grid % GRID != 0], GRID * n,
+                                                   GRID_LINE_ERROR, phase))
+            return
+        stage = f"{key}_harmonics" if phase == "first" else f"{phase}_{key}_harmonics"
+        harmonics = all_harmonics(n) if harmonics is None else harmonics
+        self._start(stage, self._sized(channel, estimate, harmonics, n, LINE_ERROR, phase))
 
     def _start(self, stage: str, step: Compensator) -> None:
         self.stage, self.step = stage, step

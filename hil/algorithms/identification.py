@@ -91,6 +91,33 @@ NO_ESTIMATE = 1e12
 FADE = 2
 
 
+def pooled(base: FrequencyResponse, extra: FrequencyResponse) -> FrequencyResponse:
+    """``base`` with the lines ``extra`` measured again pooled in, each weighted by its inverse variance.
+
+    The bounds of both are ``n_sigma`` standard errors of the same kind, so ``beta |H|`` and ``phi``
+    combine as standard errors do (``1 / sigma^2 = 1 / sigma_1^2 + 1 / sigma_2^2``); a line without
+    an estimate (bound :data:`NO_ESTIMATE`) weighs nothing.
+    """
+    at = np.searchsorted(base.harmonics, extra.harmonics)
+    if not np.array_equal(base.harmonics[np.minimum(at, base.harmonics.size - 1)], extra.harmonics):
+        raise ParameterError("extra.harmonics", extra.harmonics, f"a subset of {base.harmonics.tolist()}")
+    v1, v2 = base.values[at], extra.values
+    s1, s2 = ([np.where(b >= NO_ESTIMATE, np.inf, b * np.maximum(np.abs(v), 1e-300)) for b, v in
+               ((base.beta_hi[at], v1), (extra.beta_hi, v2))])
+    w1, w2 = 1 / s1 ** 2, 1 / s2 ** 2
+    both = w1 + w2 > 0
+    value = np.where(both, (w1 * v1 + w2 * v2) / np.where(both, w1 + w2, 1), v1)
+    beta = np.where(both, np.minimum(1 / np.sqrt(np.where(both, w1 + w2, 1)) / np.maximum(np.abs(value), 1e-300),
+                                     NO_ESTIMATE), base.beta_hi[at])
+    p1, p2 = np.maximum(base.phi[at], 1e-300), np.maximum(extra.phi, 1e-300)
+    phi = np.where(w2 == 0, base.phi[at], np.where(w1 == 0, extra.phi,
+                                                    np.minimum(1 / np.sqrt(1 / p1 ** 2 + 1 / p2 ** 2), np.pi)))
+    values, beta_all, phi_all = base.values.copy(), base.beta_hi.copy(), base.phi.copy()
+    values[at], beta_all[at], phi_all[at] = value, beta, phi
+    return FrequencyResponse(base.harmonics, values, base.sectors, base.fs_hz, base.channel, beta_all,
+                             beta_all.copy(), phi_all, base.revolutions + extra.revolutions)
+
+
 def periodic_shaped_quantise(x: np.ndarray, lsb: float, limit: float) -> np.ndarray:
     """One period of ``x`` on multiples of ``lsb`` within ``±limit``, rounded by second-order error feedback.
 

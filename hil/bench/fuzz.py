@@ -9,6 +9,7 @@ exception, and a refused service request changes nothing.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -16,6 +17,8 @@ import sys
 import time
 import tomllib
 from typing import Any
+
+import numpy as np
 
 from firmware_sim.drive import drive_info
 from firmware_sim.preset import PRESET_DIR, Preset, PresetError, load_preset, parse_preset
@@ -219,8 +222,29 @@ def check_preset(table: dict) -> None:
         assert _FIELD.match(str(exc)), str(exc)
         return
     assert isinstance(preset, Preset)
-    numbers = [v for v in vars(preset).values() if isinstance(v, float)]
-    assert all(math.isfinite(v) for v in numbers), preset
+    bad = [(path, v) for path, v in _numbers(preset, "preset") if not math.isfinite(v)]
+    assert not bad, bad  # every number, down to each mode, notch, periodic line and RRO table entry
+
+
+def _numbers(obj: Any, path: str):
+    """``(path, value)`` of every number inside a preset: dataclass fields, sequences, dicts, arrays."""
+    if isinstance(obj, bool) or obj is None or isinstance(obj, str):
+        return
+    if isinstance(obj, (int, float, np.integer, np.floating)):
+        yield path, float(obj)
+    elif isinstance(obj, complex):
+        yield from ((f"{path}.real", obj.real), (f"{path}.imag", obj.imag))
+    elif isinstance(obj, np.ndarray):
+        yield from ((f"{path}{list(i)}", float(v)) for i, v in np.ndenumerate(np.abs(obj)))
+    elif dataclasses.is_dataclass(obj):
+        for f in dataclasses.fields(obj):
+            yield from _numbers(getattr(obj, f.name), f"{path}.{f.name}")
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from _numbers(v, f"{path}[{k!r}]")
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            yield from _numbers(v, f"{path}[{i}]")
 
 
 # ---- runners ----------------------------------------------------------------------------------------
