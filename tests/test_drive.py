@@ -52,6 +52,35 @@ def test_injection_outside_the_dac_range_is_clamped_counted_flagged(graham):
     assert "clamped" in d.counters.flags
 
 
+@pytest.mark.parametrize("channel", [Channel.DAC, Channel.REF])
+def test_injection_moves_the_pes_by_the_exact_path_response(graham, channel):
+    # DAC: pes = S d - R x; REF: pes = S (d - x) (hil.algorithms.base). With the same noise seed the PES
+    # difference with and without x is -H x: its steady-state DFT lines equal -H(e^jw_k) X_k, H from the
+    # model's closed-loop formulas (themselves checked against python-control below); the answer is
+    # 100 PES LSBs in amplitude, the two quantisers leave a few
+    n = graham.sectors
+    k = np.array([3, 20, 45])
+    t = np.arange(n * 40)
+    path = DriveModel.from_preset(graham)
+    h = (path.process_sensitivity if channel is Channel.DAC else path.sensitivity)(k * graham.spin_hz)
+    amp = 0.1 / np.abs(h)  # each line answers 0.1 track (its DAC amplitude a few LSB at harmonic 3)
+    x = amp @ np.cos(2 * np.pi * np.outer(k, t) / n + np.arange(k.size)[:, None])
+    assert np.max(np.abs(x)) < EmulatedDrive(graham, seed=2).info.full_scale(channel)
+    blocks = [5] * 96 + [40] * 48
+    blocks.append(t.size - sum(blocks))
+    driven = EmulatedDrive(graham, seed=2)
+    starts = np.cumsum([0] + blocks[:-1])
+    pes = np.concatenate([driven.run(b, channel, x[a:a + b]) for a, b in zip(starts, blocks, strict=True)])
+    assert driven.counters.clamped == 0
+    # deterministic with an injection too, whatever the block size
+    assert np.array_equal(pes, EmulatedDrive(graham, seed=2).run(t.size, channel, x))
+    diff = (pes - EmulatedDrive(graham, seed=2).run(t.size)).reshape(-1, n)[-8:].mean(0)
+    lines = np.fft.rfft(diff)[k]
+    expected = -h * np.fft.rfft(x[-n:])[k]
+    assert np.abs(expected).min() > 90 * n / 2 * driven.info.pes_lsb_track
+    np.testing.assert_allclose(lines, expected, rtol=0.02)  # measured 0.73 % (DAC), 0.89 % (REF)
+
+
 def test_exact_sensitivity_matches_closed_loop_state_space(graham):
     # independent computation: python-control's feedback() of the same plant and controller
     import control

@@ -84,7 +84,17 @@ def test_malformed_frames_are_counted_and_rejected_by_the_drive():
         assert proc.poll() is None  # still serving
         with Link.open(url) as link:
             loop = CompensatorLoop(link, lookahead=120)
-    assert loop.info.preset == "graham2006"
+            flags = []  # DRIVE_STATUS flags as each PES batch arrives: the drive counted the three bad frames
+            loop.engage(ZeroInjection(loop.info, loop.lookahead), ramp_in=False)
+            loop.run(lambda k, p: flags.append(loop.counters.drive_status.get("drive_flags")) or k >= 4 * 120,
+                     seconds=60)
+            loop.disengage()
+    assert loop.info.preset == "graham2006"  # the valid request after the bad frames was answered
+    seen = [f for f in flags if f is not None]
+    rejected = int(codec.StatusFlags.REJECTED)
+    # the first revolution's status carries the rejections; the flag clears once reported (none since)
+    assert seen and seen[0] & rejected, flags
+    assert not seen[-1] & rejected, flags
 
 
 def test_decoder_rejects_without_crashing():
