@@ -52,3 +52,24 @@ def test_demo_two_drives_in_one_monitor_and_final_near_the_floor():
         # the acceptance: final PES 3-sigma within 10 % of the floor (same seed, RRO off)
         assert d["final_pes_3sigma_pct"] <= 1.10 * d["floor_pes_3sigma_pct"]
         assert d["baseline_pes_3sigma_pct"] > 1.5 * d["floor_pes_3sigma_pct"]
+
+
+@pytest.mark.slow
+def test_default_demo_table_every_iteration_over_one_window():
+    # README's default demo (real time, one drive), short: the table lists the baseline, the ILC's
+    # identification and every table it learned, in order; each row's figures are over one stated
+    # window, so PES^2 = RRO^2 + NRRO^2 (1 - 1/(N M)) exactly for the estimators of hil.algorithms.stats,
+    # up to RRO's clipping at zero (a few % of NRRO^2)
+    ep = free_endpoint()
+    out = subprocess.run([sys.executable, "-m", "hil.cli", "demo", "--seconds", "12", "--json", "--router", ep],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    rows = json.loads(out.stdout)["history"]
+    assert [r["row"] for r in rows[:2]] == ["baseline", "identification"]
+    iterations = [r["iteration"] for r in rows[2:]]
+    assert iterations == list(range(1, len(iterations) + 1)) and len(iterations) >= 5
+    for r in rows:
+        assert 1 <= r["window_revolutions"] <= r["revolutions"], r
+        if r["rro_3sigma_pct"] is not None and r["window_revolutions"] >= 2:
+            split = r["rro_3sigma_pct"] ** 2 + r["nrro_3sigma_pct"] ** 2
+            assert abs(r["pes_3sigma_pct"] ** 2 / split - 1) < 0.1, r

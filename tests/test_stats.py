@@ -94,7 +94,11 @@ def test_accumulator_cuts_unaligned_blocks_into_revolutions():
         np.testing.assert_array_equal(values, stream[r * N:(r + 1) * N])
     assert acc.incomplete == 1  # the partial revolution 0
     np.testing.assert_array_equal(acc.window, stream[7 * N:].reshape(3, N))
-    assert acc.stats() == pes_stats(stream[7 * N:].reshape(3, N))
+    assert acc.stats() == {**pes_stats(stream[7 * N:].reshape(3, N)), "revolutions": 3}
+    # only the revolutions from one on (a table held since revolution 8), and at least the latest one
+    assert acc.stats(since=8) == {**pes_stats(stream[8 * N:].reshape(2, N)), "revolutions": 2}
+    latest = acc.stats(since=12)
+    assert latest["revolutions"] == 1 and latest["pes_3sigma_pct"] == pes_stats(stream[9 * N:].reshape(1, N))["pes_3sigma_pct"]
     acc.clear()
     assert acc.window.shape == (0, N)
 

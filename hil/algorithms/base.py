@@ -77,6 +77,12 @@ class Compensator(ABC):
         """Small dict of method internals for telemetry (numbers only)."""
         return {}
 
+    def table_since(self, sample: int) -> int | None:
+        """First sample of the fixed injection table in effect at ``sample``, or ``None`` where the
+        injection is not one table held (it adapts every sample, or excites): the service's RRO/NRRO
+        split is then over a sliding window, else over the table's revolutions only."""
+        return None
+
 
 class ZeroInjection(Compensator):
     """Engaged but injecting nothing: the baseline run and the link benchmark."""

@@ -337,6 +337,7 @@ class IlcCompensator(Compensator):
         self._measurement: ShapedMeasurement | None = None
         self._window: int | None = None  # first sample of the current averaging window
         self._identified: int | None = None  # first sample after the identification's injection
+        self._tables: list[int] = []  # first samples of the latest tables taken into use (table_since)
         self._seen = -1  # highest PES sample received
         self._buf = np.full((self.revolutions, n), np.nan)
         self.error_norm = self.rro_3sigma = float("nan")
@@ -349,6 +350,10 @@ class IlcCompensator(Compensator):
     def table_start(self) -> int:
         """First sample injected with the latest table ``z`` (0 for the initial table)."""
         return self._switch_at
+
+    def table_since(self, sample: int) -> int | None:
+        starts = [s for s in self._tables if s <= sample]
+        return max(starts) if starts else None
 
     @property
     def phase(self) -> str:
@@ -401,6 +406,7 @@ class IlcCompensator(Compensator):
             self._design(self._measurement.result())
             e0, end = self._measurement.repeatable(), self._measurement.end
             self._identified = end
+            self._tables.append(end)
             self._measurement = None
             self._window = end + self.settle * n
             if e0.shape[0] >= 2:  # pairs of revolutions: (pes+ + pes-) / 2
@@ -448,6 +454,7 @@ class IlcCompensator(Compensator):
         full = self.info.full_scale(Channel.REF)
         self._z_old = self.z if self._z_old is None else self._z_old
         self._switch_at = next_boundary(first_unsent, self.info.sectors)
+        self._tables = [*self._tables[-3:], self._switch_at]
         self.z = np.clip(ilc_update(self.z, error, self.design.theta, self.gamma), -full, full)
         self.iteration += 1
         self.updates += 1
@@ -487,6 +494,7 @@ class IlcCompensator(Compensator):
                                    np.asarray(state["contraction"], dtype=float),
                                    {int(k): v for k, v in state["modified"].items()})
         self.z, self.iteration, self.gamma, self._learning, self.updates = z, iteration, gamma, learning, updates
+        self._tables = []  # a restored table: from when it takes effect is not known here
 
     def internals(self) -> dict[str, Any]:
         d = self.design

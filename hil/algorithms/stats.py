@@ -136,7 +136,7 @@ class RevolutionAccumulator:
             raise ParameterError("window", window, ">= 1 revolutions")
         self.sectors = int(sectors)
         self._buf = np.zeros(self.sectors)
-        self._window: deque[np.ndarray] = deque(maxlen=int(window))
+        self._window: deque[tuple[int, np.ndarray]] = deque(maxlen=int(window))  # (revolution, PES)
         self._next: int | None = None  # next expected sample index
         self._valid_from = 0  # first sample of the current contiguous run
         self.incomplete = 0
@@ -163,7 +163,7 @@ class RevolutionAccumulator:
             if s + c == n:
                 if self._valid_from <= rev * n:
                     done.append((rev, self._buf.copy()))
-                    self._window.append(done[-1][1])
+                    self._window.append(done[-1])
                 else:
                     self.incomplete += 1
         if x.size:
@@ -173,11 +173,13 @@ class RevolutionAccumulator:
     @property
     def window(self) -> np.ndarray:
         """The last emitted revolutions, oldest first, shape ``(M, N)`` with ``M <= window``."""
-        return np.array(self._window).reshape(-1, self.sectors)
+        return np.array([row for _, row in self._window]).reshape(-1, self.sectors)
 
-    def stats(self) -> dict[str, float]:
-        """:func:`pes_stats` of :attr:`window` (needs one emitted revolution)."""
-        return pes_stats(self.window)
+    def stats(self, since: int | None = None) -> dict[str, float]:
+        """:func:`pes_stats` of :attr:`window`, only its revolutions from ``since`` on when given (the
+        latest one at least), with ``revolutions``: how many it covers. Needs one emitted revolution."""
+        rows = [row for rev, row in self._window if since is None or rev >= since] or [self._window[-1][1]]
+        return {**pes_stats(np.array(rows)), "revolutions": len(rows)}
 
     def clear(self) -> None:
         """Forget the window (e.g. when the compensator changes); the stream position is kept."""

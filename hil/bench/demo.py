@@ -177,9 +177,14 @@ def demo_main(args: argparse.Namespace) -> int:
             rows = s["history"]
             if not rows:
                 print("  (no revolution recorded)")
-            for row in rows[:9] + (rows[-1:] if len(rows) > 9 else []):
-                print(f"  iteration {row['iteration']:3d}  PES 3σ {row['pes_3sigma_pct']:6.2f} %  "
-                      f"RRO {_pct(row['rro_3sigma_pct'])}  NRRO {_pct(row['nrro_3sigma_pct'])}")
+            else:
+                print("  each row over its last revolutions (window): the baseline's, the table's; "
+                      "PES² ≈ RRO² + NRRO²")
+            for row in rows[:11] + (rows[-1:] if len(rows) > 11 else []):
+                name = row["row"] if row["iteration"] is None else f"iteration {row['iteration']:3d}"
+                print(f"  {name:>14}  PES 3σ {row['pes_3sigma_pct']:6.2f} %  RRO {_pct(row['rro_3sigma_pct'])}  "
+                      f"NRRO {_pct(row['nrro_3sigma_pct'])}  window {row['window_revolutions']:3d} of "
+                      f"{row['revolutions']:4d} rev")
     return 1 if failed else 0
 
 

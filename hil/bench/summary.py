@@ -17,28 +17,40 @@ def floor_pes_3sigma_pct(preset: str, seed: int, last_revolution: int, revolutio
 
 
 def iteration_table(history: list[dict], preset: str, seed: int) -> dict:
-    """Baseline, one row per ILC iteration, and the floor, from the service's stats history.
+    """The baseline, the identification and one row per ILC table (``iteration``), from the service's stats.
 
-    A row's PES 3-sigma combines its revolutions' variances; RRO and NRRO are the
-    service's window figures at the row's last revolution.
+    Each row's PES, RRO and NRRO 3-sigma are over one stated window: ``window_revolutions`` of the
+    service's statistics at the row's last revolution (the baseline's last revolutions; the
+    revolutions of the row's table, :meth:`~hil.algorithms.base.Compensator.table_since`), so
+    ``PES^2 ~ RRO^2 + NRRO^2``. The identification excites instead of holding a table: its row
+    gives only the PES 3-sigma over all its revolutions.
     """
-    rows: dict[int, list[dict]] = {}
+    rows: dict[tuple[int, int], list[dict]] = {}  # (order, iteration) -> its revolutions
     for h in history:
         if h["state"] == "idle":
-            rows.setdefault(0, []).append(h)
+            rows.setdefault((0, 0), []).append(h)
+        elif h["state"] == "identifying":
+            rows.setdefault((1, 0), []).append(h)
         elif h["state"] == "learning" and h["internals"].get("iteration") is not None:
-            rows.setdefault(int(h["internals"]["iteration"]) + 1, []).append(h)
+            rows.setdefault((2, int(h["internals"]["iteration"])), []).append(h)
     table = []
-    for i in sorted(rows):
-        revs = rows[i]
-        table.append({
-            "iteration": i, "revolutions": len(revs),
-            "pes_3sigma_pct": round(float(np.sqrt(np.mean([r["pes_3sigma_pct"] ** 2 for r in revs]))), 4),
-            "rro_3sigma_pct": revs[-1]["rro_3sigma_pct"], "nrro_3sigma_pct": revs[-1]["nrro_3sigma_pct"],
-            "max_abs_pes_pct": revs[-1]["max_abs_pes_pct"]})
+    for order, iteration in sorted(rows):
+        revs, last = rows[order, iteration], rows[order, iteration][-1]
+        row = {"row": ("baseline", "identification", "iteration")[order],
+               "iteration": iteration if order == 2 else None, "revolutions": len(revs)}
+        if order == 1:
+            row |= {"window_revolutions": len(revs),
+                    "pes_3sigma_pct": round(float(np.sqrt(np.mean([r["pes_3sigma_pct"] ** 2 for r in revs]))), 4),
+                    "rro_3sigma_pct": None, "nrro_3sigma_pct": None,
+                    "max_abs_pes_pct": max(r["max_abs_pes_pct"] for r in revs)}
+        else:
+            row |= {"window_revolutions": last["window_revolutions"], "pes_3sigma_pct": last["window_pes_3sigma_pct"],
+                    "rro_3sigma_pct": last["rro_3sigma_pct"], "nrro_3sigma_pct": last["nrro_3sigma_pct"],
+                    "max_abs_pes_pct": last["max_abs_pes_pct"]}
+        table.append(row)
     last = history[-1]["revolution"] if history else 0
     return {"method": "ilc", "preset": preset, "seed": seed,
-            "baseline_pes_3sigma_pct": table[0]["pes_3sigma_pct"] if table else None,
+            "baseline_pes_3sigma_pct": table[0]["pes_3sigma_pct"] if table and table[0]["row"] == "baseline" else None,
             "final_pes_3sigma_pct": history[-1]["window_pes_3sigma_pct"] if history else None,
             "floor_pes_3sigma_pct": round(floor_pes_3sigma_pct(preset, seed, last), 4),
             "revolutions": last, "history": table}

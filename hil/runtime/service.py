@@ -291,7 +291,8 @@ class Service:
                "revolution": self.status.revolution, "lookahead": self.loop.lookahead}
         self._emit("state", msg)
         if self.progress:
-            print(f"[hil] state {self.status.state} ({self.status.method})", file=sys.stderr, flush=True)
+            why = f": {self.status.alarm}" if self.status.state == "fault" and self.status.alarm else ""
+            print(f"[hil] state {self.status.state} ({self.status.method}){why}", file=sys.stderr, flush=True)
 
     def _emit(self, kind: str, msg: dict) -> None:
         msg = {"schema": SCHEMA_VERSION, **msg}
@@ -547,11 +548,15 @@ class Service:
         t0 = time.perf_counter()
         self.status.revolution = rev
         comp = self.loop.compensator
-        window = self.acc.stats()
+        table = None if comp is None else comp.table_since(rev * self.info.sectors)
+        # RRO and NRRO over one table's revolutions only: a window across a table change counts the
+        # change as NRRO
+        window = self.acc.stats(None if table is None else -(-table // self.info.sectors))
         one = three_sigma_pct(pes)
         stats = {"revolution": rev, "pes_3sigma_pct": one, "rro_3sigma_pct": window["rro_3sigma_pct"],
                  "nrro_3sigma_pct": window["nrro_3sigma_pct"], "max_abs_pes_pct": window["max_abs_pes_pct"],
-                 "window_pes_3sigma_pct": window["pes_3sigma_pct"], "state": self.state,
+                 "window_pes_3sigma_pct": window["pes_3sigma_pct"], "window_revolutions": window["revolutions"],
+                 "state": self.state,
                  "method": self.status.method,
                  "harmonics_pct": harmonic_amplitudes(pes, min(10, self.info.sectors // 2))[1:].tolist(),
                  "internals": comp.internals() if comp is not None else {}}

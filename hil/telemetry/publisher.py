@@ -17,8 +17,10 @@ numpy values are welcome and NaN or inf are sent as ``null`` (strict JSON).
 The fields the monitor reads:
 
 - state: ``state`` (str), ``method`` (str or null), ``params`` (dict)
-- stats: ``revolution``, ``pes_3sigma_pct``, ``rro_3sigma_pct``, ``nrro_3sigma_pct``,
-  ``internals`` (dict of numbers, ``Compensator.internals()``)
+- stats: ``revolution``, ``pes_3sigma_pct`` (that revolution), ``rro_3sigma_pct``, ``nrro_3sigma_pct`` and
+  ``window_pes_3sigma_pct`` over the last ``window_revolutions`` (a sliding window, or the revolutions of
+  the injection table in effect, ``Compensator.table_since``), ``internals`` (dict of numbers,
+  ``Compensator.internals()``)
 - link: ``late``, ``lost``, ``clamped``, ``lookahead``
 - alarm: ``level``, ``message``
 
