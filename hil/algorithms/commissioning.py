@@ -22,6 +22,7 @@ object: the runtime runs :attr:`Commissioning.step` (one compensator on one chan
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -57,7 +58,7 @@ MAX_UNCERTAINTY = 0.3
 PROBE_GROWTH = 8.0
 #: an excitation is sized to take the PES 3-sigma this fraction of the way to the budget's (design target),
 #: never beyond LIMIT_FRACTION (room for the NRRO's spread from one budget window to the next)
-TARGET_FRACTION = 0.3
+TARGET_FRACTION = 0.45
 LIMIT_FRACTION = 0.6
 #: the budget's PES 3-sigma is taken over at least this many samples (whole revolutions): its relative
 #: standard error is then about 1 / sqrt(2 x 1024) = 2 % for white noise
@@ -188,6 +189,7 @@ class Commissioning:
         self._redone = 0  # measurements run again after their PES was lost
         self._allotment: dict[Channel, float] = {}  # channel -> drive samples for its sized stages
         self._phase = ""  # the sized stage running: first, refine, focus or grid
+        self._first: FrequencyResponse | None = None  # the first shaped pass, pooled into the refinement
         self._refined: FrequencyResponse | None = None  # the refinement, while its weak lines are measured again
         #: revolutions in the budget's 3-sigma window
         self.window = -(-WINDOW_SAMPLES // info.sectors)
@@ -288,11 +290,11 @@ class Commissioning:
             self._start_sized(channel, measured, "first")
             return
         if self._phase == "first":
-            first = step.result()  # shaped by the probe, whose high lines may have been lost in the noise
-            self._start_sized(channel, first, "refine")
+            self._first = step.result()  # shaped by the probe, whose high lines may have been lost in the noise
+            self._start_sized(channel, self._first, "refine")
             return
         if self._phase == "refine":
-            refined = step.result()
+            refined = pooled(self._first, step.result())  # the first pass's estimates count too
             weak = refined.relative_uncertainty > step.n_sigma * LINE_ERROR
             if weak.any():  # the lines the shaping left short (a line within the noise was shaped on its bound)
                 self._refined = refined
@@ -365,7 +367,12 @@ class Commissioning:
         return float(np.sqrt(ratio ** 2 - 1) * self.baseline.pes_3sigma / 3)
 
     def _growth(self, channel: Channel, measured: FrequencyResponse, amp: float) -> float:
-        sigma = float(np.std(excitation_response(measured, self.step.excitation)))
+        # on the upper bound of |H| (at most twice the estimate): a small probe's estimate may be low by
+        # its uncertainty, and the next probe is sized on it (perez2008: 1.82 x the baseline's 3-sigma
+        # where 1.45 x was meant)
+        bound = 1 + np.minimum(measured.relative_uncertainty, 1)
+        upper = dataclasses.replace(measured, values=measured.values * bound)
+        sigma = float(np.std(excitation_response(upper, self.step.excitation)))
         return float(np.clip(self._target_sigma() / max(sigma, 1e-300), 1.0, PROBE_GROWTH))
 
     def _too_small(self, step: SensitivityMeasurement, measured: FrequencyResponse) -> bool:
