@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from firmware_sim.fault_proxy import DOWN, UP, FaultProxy, LinkFaults
-from hil.algorithms.base import ZeroInjection
+from hil.algorithms.base import Injection, ZeroInjection
 from hil.bench import faults
 from hil.bench.harness import drive_process
-from hil.core import ParameterError
+from hil.core import Channel, ParameterError
 
 N = 120  # graham2006 sectors
 LOOKAHEAD_BATCHES = 5 * N // 5  # the link rows' look-ahead: 5 revolutions of 5-sample batches
@@ -216,3 +216,45 @@ def test_proxy_severs_at_the_chosen_time_and_serves_again(drive):
             assert px.severed == 1 and 0.3 <= time.perf_counter() - t0
         with Link.open(px.url) as link:  # a new connection is served
             assert CompensatorLoop(link).info.preset == faults.PRESET
+
+
+class _FailsAfter(ZeroInjection):
+    """A REF sine table at the first harmonic (a quarter of full scale: PES answers it through the small S
+    there) that raises once it has seen ``samples`` of PES."""
+
+    name = "fails"
+
+    def __init__(self, info, lookahead, samples):
+        super().__init__(info, lookahead, Channel.REF)
+        self.samples, self.seen = samples, 0
+        self.table = 0.25 * info.full_scale(Channel.REF) * np.sin(2 * np.pi * np.arange(info.sectors) / info.sectors)
+
+    def process(self, first_sample, pes):
+        self.seen += len(pes)
+        if self.seen > self.samples:
+            raise RuntimeError("boom")
+        j = first_sample + self.lookahead + np.arange(len(pes))
+        return Injection(Channel.REF, first_sample + self.lookahead, self.table[j % self.info.sectors])
+
+
+@pytest.mark.slow
+def test_a_method_that_raises_is_replayed_then_ramped_out_and_the_service_says_why(drive):
+    # the compensator's exception must not reach the operator as a traceback nor the drive as a step:
+    # its last revolution is repeated (Replay) while the service ramps it to zero, in state fault
+    with faults.running_service(drive) as svc:
+        svc.run(seconds=20, until=lambda s: len(s.history) >= 4)
+        sent = []
+        comp = _FailsAfter(svc.info, svc.loop.lookahead, 30 * N)
+        svc.start(comp, "fails")
+        svc.run(seconds=30, until=lambda s: s.loop.compensator is comp and s.loop.ramp.settled)
+        svc.loop.on_injection = lambda first, channel, values: sent.append(np.asarray(values))
+        svc.run(seconds=30, until=lambda s: s.state == "fault" and s.loop.ramp.gain == 0.0 and s.transition is None)
+        assert svc.state == "fault" and "method failed: fails: RuntimeError: boom" in svc.status.alarm
+        assert isinstance(svc.loop.compensator, ZeroInjection)
+        held = len(svc.history)
+        svc.run(seconds=20, until=lambda s: len(s.history) >= held + 2)
+    x = np.concatenate(sent)
+    lsb = svc.info.lsb(Channel.REF)
+    step = 2 * np.pi / N * 0.25 * svc.info.full_scale(Channel.REF)  # the sine's own largest step per sample
+    assert np.max(np.abs(np.diff(x))) <= step + 2 * lsb  # no step where the method failed, nor after
+    assert np.all(x[-N:] == 0)  # ramped out to zero and held

@@ -98,7 +98,8 @@ def test_accumulator_cuts_unaligned_blocks_into_revolutions():
     # only the revolutions from one on (a table held since revolution 8), and at least the latest one
     assert acc.stats(since=8) == {**pes_stats(stream[8 * N:].reshape(2, N)), "revolutions": 2}
     latest = acc.stats(since=12)
-    assert latest["revolutions"] == 1 and latest["pes_3sigma_pct"] == pes_stats(stream[9 * N:].reshape(1, N))["pes_3sigma_pct"]
+    assert latest["revolutions"] == 1
+    assert latest["pes_3sigma_pct"] == pes_stats(stream[9 * N:].reshape(1, N))["pes_3sigma_pct"]
     acc.clear()
     assert acc.window.shape == (0, N)
 

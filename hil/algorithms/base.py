@@ -101,3 +101,27 @@ class ZeroInjection(Compensator):
 
     def restore(self, state: dict[str, Any]) -> None:
         pass
+
+
+class Replay(Compensator):
+    """The last revolution of injection a failed method asked for, repeated while the service ramps it out:
+    no step on the drive when a method raises. Holds no learned state (nothing of it is saved)."""
+
+    name = "replay"
+
+    def __init__(self, info: DriveInfo, lookahead: int, channel: Channel, table: np.ndarray):
+        super().__init__(info, lookahead)
+        self.channel = channel
+        self.table = np.array(table, dtype=float)
+        if self.table.shape != (info.sectors,):
+            raise ParameterError("table", self.table.shape, f"({info.sectors},): one value per sector")
+
+    def process(self, first_sample: int, pes: np.ndarray) -> Injection:
+        j = first_sample + self.lookahead + np.arange(len(pes))
+        return Injection(self.channel, first_sample + self.lookahead, self.table[j % self.info.sectors])
+
+    def snapshot(self) -> dict[str, Any]:
+        return {}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        pass

@@ -88,6 +88,26 @@ def _free(endpoint: str) -> str | None:
 
 #: seconds to wait for a started process to say it is ready
 READY_S = 120.0
+#: real time is offered for N drive/service pairs only where one pair runs lockstep at least
+#: CAPACITY x N / cores times real time: a pair is two busy processes, and 7/8 of the host is left for
+#: the stalls of a shared machine (ours)
+CAPACITY = 16.0
+CHECK_REVOLUTIONS = 300
+
+
+def lockstep_speed(preset: str) -> float:
+    """How many times real time one drive/compensator pair runs in lockstep on this host now (look-ahead one
+    revolution, zero injection; timed from its first revolution to its last, the processes' start excluded)."""
+    from firmware_sim.preset import load_preset  # the emulator: imported only when checking
+    from hil.algorithms.base import ZeroInjection
+
+    from .harness import lockstep_run
+
+    p = load_preset(preset)
+    times: list[float] = []
+    lockstep_run(preset, ZeroInjection, CHECK_REVOLUTIONS, p.sectors, timeout_s=120.0,
+                 on_revolution=lambda rev, pes, comp: times.append(time.perf_counter()))
+    return (len(times) - 1) * p.sectors / p.fs_hz / max(times[-1] - times[0], 1e-9)
 
 
 def demo_main(args: argparse.Namespace) -> int:
@@ -109,6 +129,14 @@ def demo_main(args: argparse.Namespace) -> int:
     from .summary import iteration_table  # the emulator's model (scipy, control): imported only when needed
 
     mode = "lockstep" if args.lockstep else "realtime"
+    if mode == "realtime":
+        speed, cores = lockstep_speed(args.preset), os.cpu_count() or 1
+        need = CAPACITY * args.drives / cores
+        if speed < need:
+            mode = "lockstep"
+            print(f"[demo] this host runs one {args.preset} pair {speed:.1f} x real time in lockstep; {args.drives} "
+                  f"in real time need >= {need:.0f} x on {cores} cores: running them lockstep", file=sys.stderr,
+                  flush=True)
     py = sys.executable
     procs: list[_Proc] = []
     tmp = tempfile.TemporaryDirectory(prefix="hil-demo-")

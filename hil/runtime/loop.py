@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from hil.algorithms.base import Compensator
+from hil.algorithms.base import Compensator, Replay
 from hil.core import Channel, DriveInfo
 from hil.protocol import codec
 from hil.protocol.busload import choose_layout
@@ -129,6 +129,9 @@ class CompensatorLoop:
         self.pes_received = 0  # end of the furthest PES batch placed
         self.status_sample = 0  # pes_next when the last DRIVE_STATUS arrived (the drive's heartbeat)
         self.last_value = 0.0
+        self._asked = np.zeros(n)
+        #: why the compensator raised (it was replaced by a :class:`Replay`), for the service to act on
+        self.method_error: str | None = None
         self.heartbeat_counter = 0
         self.next_heartbeat = 0
         self.state_code = 0
@@ -165,6 +168,7 @@ class CompensatorLoop:
         self.ramp = Ramp(self.info.sectors, 0.0 if ramp_in else 1.0)
         self.last_value = 0.0
         self.sent = 0
+        self._asked = np.zeros(self.info.sectors)  # the last revolution of injection asked for, by sector
         self._send(compensator.prime(start).values)  # at gain 0 when ramping in: the ramp starts after
         self.ramp.target = 1.0
         self.next_heartbeat = start
@@ -185,6 +189,7 @@ class CompensatorLoop:
     def _send(self, values: np.ndarray) -> None:
         """Ramp, limit, quantise and send injection values for the next samples in order."""
         lim = self.limits_for(self.channel)
+        self._asked[(self.start + self.sent + np.arange(values.size)) % self.info.sectors] = values
         values, clamped, self.last_value = lim.apply(self.ramp.apply(values), self.last_value)
         self.counters.clamped += clamped
         lsb = self.info.dac_lsb if self.channel is Channel.DAC else self.info.ref_lsb_track
@@ -314,7 +319,13 @@ class CompensatorLoop:
                     if k < self.start:
                         pes, k = pes[self.start - k:], self.start
                     t0 = time.perf_counter()
-                    inj = self.compensator.process(k, pes)
+                    try:
+                        inj = self.compensator.process(k, pes)
+                    except Exception as exc:  # noqa: BLE001 - whatever a method raises, the drive gets no step
+                        failed = self.compensator
+                        self.method_error = f"{failed.name or type(failed).__name__}: {type(exc).__name__}: {exc}"
+                        self.compensator = Replay(self.info, self.lookahead, self.channel, self._asked)
+                        inj = self.compensator.process(k, pes)
                     missing = inj.first_sample - (self.start + self.sent)
                     if missing > 0:  # PES batches were lost: keep the stream contiguous (hold)
                         self._send(np.full(missing, self.last_value))

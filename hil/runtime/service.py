@@ -40,7 +40,7 @@ import can
 import numpy as np
 
 from hil.algorithms import registry
-from hil.algorithms.base import Compensator, ZeroInjection
+from hil.algorithms.base import Compensator, Replay, ZeroInjection
 from hil.algorithms.commissioning import Budget, Commissioning, CommissioningError
 from hil.algorithms.stats import RevolutionAccumulator, harmonic_amplitudes, three_sigma_pct
 from hil.commands.protocol import VERBS, CommandError, make_reply
@@ -462,8 +462,8 @@ class Service:
 
     def _save(self) -> bool:
         comp = self.loop.compensator
-        if self.store is None or self.status.method is None or comp is None:
-            return False
+        if self.store is None or self.status.method is None or comp is None or isinstance(comp, Replay):
+            return False  # a failed method's stand-in: the last state saved stands
         state = comp.snapshot()
         with self._autosaver.writing if self._autosaver is not None else contextlib.nullcontext():
             if self._autosaver is not None:
@@ -605,6 +605,8 @@ class Service:
             return
         if self.state not in ("learning", "adapting") or g.baseline is None or comp is None:  # not identifying
             return
+        if self.quality_frozen:  # late or lost samples: the PES judges the link (adaptation is frozen), not the method
+            return
         if pes_3sigma > g.factor * g.baseline:
             self._fault(f"divergence: PES 3-sigma {100 * pes_3sigma:.2f} % > {g.factor} x baseline "
                         f"{100 * g.baseline:.2f} %; last good parameters restored")
@@ -710,6 +712,10 @@ class Service:
         return True
 
     def _on_pes(self, k: int, pes: np.ndarray) -> bool:
+        if self.loop.method_error is not None:  # the method raised: its last revolution is replayed, ramped out
+            why, self.loop.method_error = self.loop.method_error, None
+            self._set_state("fault", alarm=f"method failed: {why}")
+            self._ramp_to(Transition(None, "fault", self.status.method))
         self._quality(k, pes.size)
         self._heartbeat()
         if self.recorder is not None:
