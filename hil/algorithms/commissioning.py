@@ -22,7 +22,6 @@ object: the runtime runs :attr:`Commissioning.step` (one compensator on one chan
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -58,7 +57,7 @@ MAX_UNCERTAINTY = 0.3
 PROBE_GROWTH = 8.0
 #: an excitation is sized to take the PES 3-sigma this fraction of the way to the budget's (design target),
 #: never beyond LIMIT_FRACTION (room for the NRRO's spread from one budget window to the next)
-TARGET_FRACTION = 0.45
+TARGET_FRACTION = 0.3
 LIMIT_FRACTION = 0.6
 #: the budget's PES 3-sigma is taken over at least this many samples (whole revolutions): its relative
 #: standard error is then about 1 / sqrt(2 x 1024) = 2 % for white noise
@@ -367,12 +366,7 @@ class Commissioning:
         return float(np.sqrt(ratio ** 2 - 1) * self.baseline.pes_3sigma / 3)
 
     def _growth(self, channel: Channel, measured: FrequencyResponse, amp: float) -> float:
-        # on the upper bound of |H| (at most twice the estimate): a small probe's estimate may be low by
-        # its uncertainty, and the next probe is sized on it (perez2008: 1.82 x the baseline's 3-sigma
-        # where 1.45 x was meant)
-        bound = 1 + np.minimum(measured.relative_uncertainty, 1)
-        upper = dataclasses.replace(measured, values=measured.values * bound)
-        sigma = float(np.std(excitation_response(upper, self.step.excitation)))
+        sigma = float(np.std(excitation_response(measured, self.step.excitation)))
         return float(np.clip(self._target_sigma() / max(sigma, 1e-300), 1.0, PROBE_GROWTH))
 
     def _too_small(self, step: SensitivityMeasurement, measured: FrequencyResponse) -> bool:
@@ -443,6 +437,9 @@ class Commissioning:
             step = SensitivityMeasurement(self.info, self.lookahead, channel, harmonics, amplitude=scale * full,
                                           revolutions=revolutions, settle=settle, lines=lines, period=period,
                                           excitations=excitations, seed=7)
+            kept = np.abs(np.fft.rfft(step.excitation, axis=1))[:, harmonics].min(axis=0) > 0
+            if kept.mean() < 0.5:  # the rounding took most lines away: smaller is no measurement
+                break
             pes = excitation_response(estimate, step.excitation)
             over = max(float(np.std(pes, axis=1).max()) / self._target_sigma(), float(np.max(np.abs(pes))) / room)
             if over <= 1.0:
@@ -452,7 +449,7 @@ class Commissioning:
         # a drive whose one LSB already moves the PES a lot: the rounding, not the amplitude, sets the
         # excitation's PES; the smallest one is taken while it stays within the budget's limit
         over, step = best
-        if over * self._target_sigma() <= self._target_sigma(LIMIT_FRACTION):
+        if step is not None and over * self._target_sigma() <= self._target_sigma(LIMIT_FRACTION):
             return step
         raise CommissioningError(f"no {channel.name} excitation fits the budget (the smallest one the wire's "
                                  f"resolution allows is predicted {over:.2f} x the design target)")
