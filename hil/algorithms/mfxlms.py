@@ -121,12 +121,15 @@ from hil.core import Channel, DriveInfo, ParameterError
 from .adaptive_filters import AdaptiveFilter, Lms, Nlms, Rls
 from .base import Compensator, Injection
 from .dsp import SHAPING_START, noise_shaped_quantise
+from .mfxlms_core import emit, run_span, sub_block_length, variable_step_size
 
 if TYPE_CHECKING:
     from hil.model.drive_model import DriveModelFile as DriveModel
 
 ALGORITHMS = ("mfxlms", "lms", "nlms", "rls")
+CORES = ("compiled", "numpy")
 MAX_BLOCK = 40
+NLMS_EPS = 1e-12
 
 
 def parse_harmonics(spec: str | list[int] | np.ndarray | None, sectors: int,
@@ -223,9 +226,13 @@ class BlockFilter:
         self._obs = np.vstack([c @ p for p in powers[:max_block]])
         markov = np.concatenate([[d[0, 0]], [(c @ p @ b)[0, 0] for p in powers[:max_block - 1]]])
         self._toeplitz = np.tril(scipy.linalg.toeplitz(markov))
-        self._powers = powers
+        self._powers = np.array(powers)  # A^0 .. A^B
         self._ctrb = np.hstack([p @ b for p in powers[max_block - 1::-1]])  # [A^{B-1} b ... b]
         self.x = np.zeros(a.shape[0])
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """``(O, T, [A^0 .. A^B], K_B, x)`` for the compiled core (which advances ``x`` in place)."""
+        return self._obs, self._toeplitz, self._powers, self._ctrb, self.x
 
     def run(self, u: np.ndarray) -> np.ndarray:
         """Output for the input block ``u`` (``len(u) <= max_block``), advancing the state."""
@@ -280,18 +287,6 @@ def robust_step_weights(model: DriveModel, harmonics: np.ndarray, spin_hz: float
 def auxiliary_error(pes: np.ndarray, r_u: np.ndarray, psi: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """``ebar = e + R_bar[u_A] - psi^T theta`` (10), rows of ``psi`` per sample."""
     return pes + r_u - psi @ theta
-
-
-def variable_step_size(v_h: float, adapting: bool, mu_ub: float, rho: float,
-                       v_d: float) -> tuple[float, bool]:
-    """Our step-size law with hysteresis (papers/README.md): returns ``(mu, adapting)``.
-
-    Adapting: ``mu = min(mu_ub, rho (v_h - v_d))``, freezing when ``v_h <= v_d``;
-    frozen: restart when ``v_h > V_ub = mu_ub/rho + v_d``.
-    """
-    if adapting and v_h <= v_d or not adapting and v_h <= mu_ub / rho + v_d:
-        return 0.0, False
-    return min(mu_ub, rho * (v_h - v_d)), True
 
 
 def step_size_bound(psi_table: np.ndarray, block: int) -> float:
@@ -549,6 +544,10 @@ class MfxLmsCompensator(Compensator):
     noise_shaping
         Round the injection to ``info.dac_lsb`` with second-order error feedback
         (default); off, the link rounds it plainly.
+    core
+        ``"compiled"`` (:mod:`.mfxlms_core`, the default for LMS, NLMS and MFX-LMS) or
+        ``"numpy"``, the reference it is tested against (the only one for RLS, whose
+        ``O(h^2)`` update is its own cost). Same results to rounding, same snapshots.
     """
 
     channel = Channel.DAC
@@ -563,7 +562,8 @@ class MfxLmsCompensator(Compensator):
                  identification: bool = False, id_init_revolutions: int = 10, id_probe: float = 0.0,
                  id_order: int | None = None, id_forgetting: float = 1.0, id_delta: float = 1e8,
                  id_revolutions: int | None = None, exact_filter: bool | None = None, guard: bool = True,
-                 guard_threshold: float = 3.0, seed: int = 0, noise_shaping: bool = True):
+                 guard_threshold: float = 3.0, seed: int = 0, noise_shaping: bool = True,
+                 core: str | None = None):
         super().__init__(info, lookahead)
         big_n = info.sectors
         self.harmonics = parse_harmonics(harmonics, big_n)
@@ -582,6 +582,9 @@ class MfxLmsCompensator(Compensator):
         if not 0 < forgetting <= 1:
             raise ParameterError("forgetting", forgetting, "(0, 1]")
         self.algorithm, self.update_block, self.v_d = algorithm, update_block, float(v_d)
+        self.core = core or ("numpy" if algorithm == "rls" else "compiled")
+        if self.core not in CORES or self.core == "compiled" and algorithm == "rls":
+            raise ParameterError("core", core, " | ".join(CORES) + " (rls: numpy)")
         self._start, self._needs_id = self._parse_groups(groups)
         weights = np.ones(h) if step_weights is None else np.asarray(step_weights, dtype=float)
         if weights.shape != (h,) or not np.all((weights > 0) & (weights <= 1)):
@@ -596,6 +599,7 @@ class MfxLmsCompensator(Compensator):
         self.alpha = np.tile(1.0 / np.abs(r_bar), 2)  # Remark 2
         self._basis = regressor_table(self.harmonics, big_n)
         self._phi = self._basis * self.alpha
+        self._phi_t = np.ascontiguousarray(self._phi.T)  # the compiled core's layout
         self._dft_weight = np.where(2 * self.harmonics == big_n, 1.0, 2.0) / big_n
         self._mask = np.zeros(2 * h)  # per column: active x step weight (_update_active)
         self._set_model(r_bar)
@@ -614,7 +618,8 @@ class MfxLmsCompensator(Compensator):
             raise ParameterError("rho", rho, "> 0")
         self.rho = float(rho)
         self.filter: AdaptiveFilter = (Rls(2 * h, forgetting, delta) if algorithm == "rls" else
-                                       Nlms(2 * h, self.mu_ub) if algorithm == "nlms" else Lms(2 * h, self.mu_ub))
+                                       Nlms(2 * h, self.mu_ub, NLMS_EPS) if algorithm == "nlms" else
+                                       Lms(2 * h, self.mu_ub))
 
         self.identifier: SecondaryPathIdentifier | None = None
         if identification:
@@ -639,6 +644,7 @@ class MfxLmsCompensator(Compensator):
             raise ParameterError("exact_filter", True, "only with a DriveModel and no identification")
         self._r_filter = (BlockFilter(process_sensitivity_system(model), update_block)
                           if can_filter and exact_filter is not False else None)
+        self._no_filter = (np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1, 1)), np.zeros((1, 1)), np.zeros(1))
         self._guard = _PhaseGuard(h, guard_threshold) if guard else None
         self._rng = np.random.default_rng(seed)
         self._probe_bit = 1.0
@@ -669,8 +675,15 @@ class MfxLmsCompensator(Compensator):
     def _set_model(self, r_bar: np.ndarray) -> None:
         self.r_bar = r_bar
         self._psi = filtered_regressor_table(self.harmonics, self.info.sectors, r_bar, self._basis) * self.alpha
+        self._psi_t = np.ascontiguousarray(self._psi.T)
         self.step_bound = step_size_bound(self._psi, self.update_block)
-        self._psi_reg = self._psi * self._mask  # the regressor of the update, weighted
+        self._set_regressor()
+
+    def _set_regressor(self) -> None:
+        """The regressor of the update, weighted, and per row the error's divisor (NLMS; else 1)."""
+        self._psi_reg = self._psi * self._mask
+        self._norm = (NLMS_EPS + np.einsum("ij,ij->i", self._psi_reg, self._psi_reg)
+                      if self.algorithm == "nlms" else np.ones(self.info.sectors))
 
     def _reset_runtime(self) -> None:
         n2 = 2 * self.harmonics.size
@@ -687,13 +700,16 @@ class MfxLmsCompensator(Compensator):
         self._forced = np.zeros(self.harmonics.size, dtype=bool)
         self._active = np.zeros(self.harmonics.size, dtype=bool)
         self._mask[:] = 0.0
-        self._psi_reg = self._psi * self._mask
+        self._set_regressor()
         self._any_active = self._all_active = False
         self.fault = ""
         self.clipped = 0
         self.last_auxiliary_error = np.zeros(0)
         self._shaping = SHAPING_START
         self._theta_emitted = np.zeros(n2)
+        slots = self.lookahead + MAX_BLOCK + 3  # >= the blocks alive: 1 sample or more each, over L + B
+        self._ring = (np.zeros(slots, dtype=np.int64), np.zeros(slots, dtype=np.int64), np.zeros((slots, n2)),
+                      np.zeros(self.lookahead + 2 * MAX_BLOCK), np.zeros(2, dtype=np.int64))
 
     @property
     def theta(self) -> np.ndarray:
@@ -713,7 +729,7 @@ class MfxLmsCompensator(Compensator):
         self._active = active
         weight = active * (1.0 if self.algorithm == "rls" else self.step_weights)  # RLS: weights ignored
         self._mask = np.tile(weight, 2)
-        self._psi_reg = self._psi * self._mask
+        self._set_regressor()
         self._any_active, self._all_active = bool(active.any()), bool(np.all(weight == 1))
 
     def _engage(self, first_sample: int) -> None:
@@ -721,6 +737,7 @@ class MfxLmsCompensator(Compensator):
         self._shaping = SHAPING_START
         self._theta_emitted = self.filter.weights.copy()
         self._segments.clear()
+        self._ring[4][:] = 0  # the compiled core's blocks
         if self._r_filter is not None:
             self._r_filter.x[:] = 0.0
         self._restart_statistics()
@@ -746,19 +763,76 @@ class MfxLmsCompensator(Compensator):
             self._engage(first_sample)
         elif first_sample != self._next:
             self._restart_statistics()
-        big_n, k, i, ub = self.info.sectors, first_sample, 0, self.update_block
-        aux, values = [], []
-        while i < pes.size:  # sub-blocks on a fixed grid (from engaging) and at revolution ends: the result
-            b = min(pes.size - i, ub - (k - self._k0) % ub, big_n - k % big_n)  # does not depend on the calls
-            aux.append(self._step(k, pes[i:i + b]))
-            values.append(self._emit(k + self.lookahead, b).values)  # with the theta of this sub-block
-            k, i = k + b, i + b
-            if k % big_n == 0:
+        run = self._run_compiled if self.core == "compiled" else self._run_numpy
+        self.last_auxiliary_error, values = run(first_sample, pes)
+        self._next = first_sample + pes.size
+        return Injection(self.channel, first_sample + self.lookahead, values)
+
+    def _sub_blocks(self, k: int, n: int) -> list[int]:
+        """Sizes of the sub-blocks of ``n`` samples from ``k`` up to the next revolution end (inclusive)."""
+        sizes: list[int] = []
+        while n > 0:
+            b = sub_block_length(k, self._k0, n, self.update_block, self.info.sectors)
+            sizes.append(b)
+            k, n = k + b, n - b
+            if k % self.info.sectors == 0:
+                break
+        return sizes
+
+    def _run_numpy(self, k: int, pes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The reference: ``(ebar, injection)`` of a call, sub-block by sub-block."""
+        i, aux, values = 0, [np.zeros(0)], [np.zeros(0)]
+        while i < pes.size:
+            for b in self._sub_blocks(k, pes.size - i):
+                aux.append(self._step(k, pes[i:i + b]))
+                values.append(self._emit(k + self.lookahead, b).values)  # with the theta of this sub-block
+                k, i = k + b, i + b
+            if k % self.info.sectors == 0:
                 self._end_of_revolution()
-        self.last_auxiliary_error = np.concatenate(aux) if aux else np.zeros(0)
-        self._next = k
-        return Injection(self.channel, first_sample + self.lookahead,
-                         np.concatenate(values) if values else np.zeros(0))
+        return np.concatenate(aux), np.concatenate(values)
+
+    def _run_compiled(self, k: int, pes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`.mfxlms_core.run_span` per span up to a revolution end; the identifier fed here."""
+        n = pes.size
+        aux, values, u_dac, probe = np.empty(n), np.empty(n), np.empty(n), np.zeros(n)
+        f = self._r_filter.arrays() if self._r_filter is not None else self._no_filter
+        i = 0
+        while i < n:
+            identifying = self.identifying
+            sizes = self._sub_blocks(k, n - i) if identifying else []
+            if sizes:  # drawn in the reference's order
+                probe[i:i + sum(sizes)] = np.concatenate([self._probe(b) for b in sizes])
+            state = self._core_state()
+            m = run_span(k, self._k0, pes[i:], self.lookahead, self.info.sectors, self.update_block, self._psi_t,
+                         self._psi_reg, self._norm, self._phi_t, self.filter.weights, self._theta_emitted,
+                         *self._ring, self._r_filter is not None, *f, self._v_buf, self._e_rev, self._acc_u, state,
+                         self._core_params(), self.frozen, self._any_active, self.algorithm == "mfxlms",
+                         self.noise_shaping, probe[i:], aux[i:], values[i:], u_dac[i:])
+            self._set_core_state(state)
+            lo = i
+            for b in sizes:
+                self.identifier.update(pes[lo:lo + b], u_dac[lo:lo + b])
+                lo += b
+            i, k = i + m, k + m
+            if k % self.info.sectors == 0:
+                self._end_of_revolution()
+        return aux, values
+
+    def _core_state(self) -> np.ndarray:
+        """The scalars the compiled core updates (``mfxlms_core.V_SUM`` ...), packed."""
+        return np.array([self._v_sum, self._v_count, self._rev_acc, self._acc_n, self.v_h, self.mu, self.adapting,
+                         self.clipped, *self._shaping])
+
+    def _set_core_state(self, state: np.ndarray) -> None:
+        v_sum, v_count, rev_acc, acc_n, v_h, mu, adapting, clipped, *shaping = state.tolist()
+        self._v_sum, self._v_count, self._rev_acc, self._acc_n = v_sum, int(v_count), rev_acc, int(acc_n)
+        self.v_h, self.mu, self.adapting, self.clipped = v_h, mu, bool(adapting), int(clipped)
+        self._shaping = tuple(shaping)
+
+    def _core_params(self) -> np.ndarray:
+        """``mfxlms_core.MU_UB`` ...: the step-size law's constants, the bound, the DAC step and limit."""
+        return np.array([self.mu_ub, self.rho, self.v_d, self.step_scale, self.step_bound, self.info.dac_lsb,
+                         self._limit])
 
     def _step(self, k: int, e: np.ndarray) -> np.ndarray:
         """One sub-block (no revolution boundary inside): auxiliary error, V_h, update."""
@@ -843,19 +917,29 @@ class MfxLmsCompensator(Compensator):
         if self.fault:
             self.frozen = True
 
+    def _probe(self, n: int) -> np.ndarray:
+        """The next ``n`` samples of the identification probe."""
+        # binary sequence, differenced: energy at high frequency where G is small, none at DC
+        bits = np.concatenate([[self._probe_bit], 2.0 * self._rng.integers(0, 2, n) - 1.0])
+        self._probe_bit = bits[-1]
+        return 0.5 * self.id_probe * np.diff(bits)
+
     def _emit(self, start: int, n: int) -> Injection:
         big_n = self.info.sectors
+        probe = self._probe(n) if self.identifying and n else np.zeros(n)
+        if self.core == "compiled":
+            u, state = np.empty(n), self._core_state()
+            emit(start, n, big_n, self._phi_t, self.filter.weights, self._theta_emitted, probe, self._core_params(),
+                 self.noise_shaping, state, *self._ring, u)
+            self._set_core_state(state)
+            return Injection(self.channel, start, u)
         s = start % big_n
         phi = self._phi[s:s + n] if s + n <= big_n else self._phi[np.arange(start, start + n) % big_n]
         theta0, theta = self._theta_emitted, self.filter.weights.copy()
         both = phi @ np.array([theta0, theta - theta0]).T
         u = both[:, 0] + np.arange(1, n + 1) / max(n, 1) * both[:, 1]  # eq. (5), L samples ahead, interpolated
         self._theta_emitted = theta
-        if self.identifying and n:
-            # binary sequence, differenced: energy at high frequency where G is small, none at DC
-            bits = np.concatenate([[self._probe_bit], 2.0 * self._rng.integers(0, 2, n) - 1.0])
-            u += 0.5 * self.id_probe * np.diff(bits)
-            self._probe_bit = bits[-1]
+        u += probe
         limit = self._limit
         if self.noise_shaping and n:
             u, self._shaping = noise_shaped_quantise(u, self.info.dac_lsb, self._shaping)
@@ -922,14 +1006,15 @@ class MfxLmsCompensator(Compensator):
 
 
 def cost_per_sample(harmonics: int = 190, algorithm: str = "mfxlms", block: int = MAX_BLOCK,
-                    samples: int = 8000, repeats: int = 3, seed: int = 0) -> float:
+                    samples: int = 8000, repeats: int = 3, seed: int = 0, core: str | None = None) -> float:
     """CPU seconds per PES sample of :meth:`MfxLmsCompensator.process` on synthetic data (best of ``repeats``).
 
     CPU time of this process (``time.process_time``), so other jobs on the machine do not count.
 
     A synthetic drive with ``N = 2 harmonics + 20`` sectors, a smooth measured-style
     ``R_bar`` (quasi-static (10)), random PES in blocks of ``block`` samples,
-    adaptation always on (v_d = 0), guard on.
+    adaptation always on (v_d = 0), guard on; ``core`` as the compensator's. The
+    first block of each repeat is not timed (it compiles the core if needed).
     """
     sectors = 2 * harmonics + 20
     info = DriveInfo(preset="synthetic", fs_hz=120.0 * sectors, sectors=sectors, rpm=7200.0,
@@ -938,14 +1023,15 @@ def cost_per_sample(harmonics: int = 190, algorithm: str = "mfxlms", block: int 
     k = np.arange(1, harmonics + 1)
     r_bar = 10.0 / k * np.exp(-1j * (0.5 + 0.02 * k))
     rng = np.random.default_rng(seed)
-    pes = 0.01 * rng.standard_normal(samples)
+    pes = 0.01 * rng.standard_normal(samples + block)
     best = np.inf
     for _ in range(repeats):
         comp = MfxLmsCompensator(info, block, r_bar, f"1-{harmonics}", algorithm=algorithm,
-                                 update_block=min(block, MAX_BLOCK))
+                                 update_block=min(block, MAX_BLOCK), core=core)
         comp.prime(0)
+        comp.process(0, pes[:block])  # warm-up
         t0 = time.process_time()
-        for i in range(0, samples - block + 1, block):
+        for i in range(block, samples - block + 1, block):
             comp.process(i, pes[i:i + block])
-        best = min(best, (time.process_time() - t0) / (samples // block * block))
+        best = min(best, (time.process_time() - t0) / ((samples // block - 1) * block))
     return best

@@ -210,11 +210,13 @@ def _mfxlms_leg(preset: str, plants: int, revolutions: int, harmonics: str | Non
         "parameters_settled_revolution": settled,
         "readaptation_revolution": readapt,
         "faults": [f for f in (internals[-1]["fault"],) if f],
-        "us_per_sample": round(cost_per_sample(190, "mfxlms") * 1e6, 3),
+        "us_per_sample": round(cost_per_sample(190, "mfxlms") * 1e6, 3),  # the compiled core
+        "us_per_sample_numpy": round(cost_per_sample(190, "mfxlms", core="numpy") * 1e6, 3),  # the reference
         "history": history,
     }
+    result["numpy_cost_ratio"] = round(result["us_per_sample_numpy"] / result["us_per_sample"], 2)
     result["rls_cost_ratio"] = round(cost_per_sample(190, "rls", samples=400, repeats=1) * 1e6
-                                     / result["us_per_sample"], 1)
+                                     / result["us_per_sample_numpy"], 1)
     figures = {"floor": floor, "ours": ours_a, "baseline": base_3s, "switch": switch, "harmonics": k,
                "baseline_pes": base, "ours_pes": pes0, "floor_pes": floor_pes[0], "theta": theta,
                "alpha": design.alpha, "step_size": np.array([r["step_size"] for r in internals]),
