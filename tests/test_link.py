@@ -40,6 +40,25 @@ def test_lockstep_1000_revolutions_zero_lost_and_same_pes_as_in_process(graham):
     assert np.allclose(pes, ref, atol=0.5 * loop.info.pes_lsb_track)
 
 
+@pytest.mark.slow
+def test_can_fd_preset_over_the_link_lockstep_40_sample_batches_same_pes():
+    # untuned-a (12 kHz, 100 sectors) needs CAN FD (classic would load the bus past 60 %): 40-sample frames
+    from firmware_sim.preset import load_preset
+
+    preset = load_preset("untuned-a")
+    n = preset.sectors
+    with drive_process("untuned-a", seed=4) as (_, url):
+        with Link.open(url) as link:
+            loop = CompensatorLoop(link, lookahead=n)
+            assert loop.fd and loop.batch == 40
+            got = _run(loop, ZeroInjection(loop.info, loop.lookahead), 300 * n)
+    pes = np.concatenate([p for _, p in got])[: 300 * n]
+    assert got[0][0] == 0 and loop.counters.pes_lost == 0
+    assert loop.counters.drive_status["drive_lost"] == 0 and loop.counters.drive_status["drive_late"] == 0
+    ref = EmulatedDrive(preset, seed=4).run(300 * n)  # independent: the same drive in this process
+    assert np.allclose(pes, ref, atol=0.5 * loop.info.pes_lsb_track)
+
+
 class _Square(Compensator):
     """A large square wave on the DAC channel, for the clamp path."""
 

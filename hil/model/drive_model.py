@@ -109,7 +109,13 @@ class DriveModelFile:
     def check_drive(self, info: DriveInfo) -> None:
         """Refuse a model of another drive (its DRIVE_INFO differs), naming what differs."""
         mine, theirs = self.info.to_dict(), info.to_dict()
-        diff = {k: (mine[k], theirs[k]) for k in mine if mine[k] != theirs.get(k)}
+
+        def same(a: Any, b: Any) -> bool:  # DRIVE_INFO carries its numbers as float32: equal at that resolution
+            if isinstance(a, float) or isinstance(b, float):
+                return isinstance(b, (int, float)) and np.float32(a) == np.float32(b)
+            return a == b
+
+        diff = {k: (mine[k], theirs.get(k)) for k in mine if not same(mine[k], theirs.get(k))}
         if diff:
             what = ", ".join(f"{k} {a!r} (model) != {b!r} (drive)" for k, (a, b) in diff.items())
             raise ModelFileError(f"model of another drive: {what}")

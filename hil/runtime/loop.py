@@ -300,10 +300,10 @@ class CompensatorLoop:
         while t_end is None or time.perf_counter() < t_end:
             frames = self.link.poll(0.02)
             now = time.perf_counter()
-            if now - last_pes > self.timeout_s:
-                raise LinkFault(f"no PES from the drive for {self.timeout_s} s")
             blocks: list[tuple[int, np.ndarray]] = []
             placed = [got for f in frames for got in self._frame(f)] + ([] if frames else self._release())
+            if not placed and now - last_pes > self.timeout_s:  # after a stall of ours, PES waiting counts
+                raise LinkFault(f"no PES from the drive for {self.timeout_s} s")
             for got in placed:
                 if blocks and blocks[-1][0] + blocks[-1][1].size == got[0]:
                     blocks[-1] = (blocks[-1][0], np.concatenate([blocks[-1][1], got[1]]))

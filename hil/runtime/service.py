@@ -33,6 +33,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -209,6 +210,9 @@ class Service:
         for method in registry.methods():  # import them now: a first start must not stall the engaged link
             registry.compensator_class(method)
         self._loop_args = {"lookahead": lookahead, "limits": limits, "timeout_s": self.policy.timeout_s}
+        self._designer: ThreadPoolExecutor | None = None  # designs run here, off the loop (_design)
+        self._designing: list[tuple[Any, Future]] = []  # start commands answered once their design is done
+        self._serving = False  # inside run()
         self.loop = CompensatorLoop(link, **self._loop_args)
         self.info = self.loop.info
         self.drive_key = f"{station}-{drive}"
@@ -307,15 +311,17 @@ class Service:
         return "learning" if comp.channel is Channel.REF else "adapting"
 
     # ---- commands ----------------------------------------------------------------------------
-    def request(self, verb: str, params: dict[str, Any] | None = None) -> dict[str, Any]:
-        """Apply one command; always a reply (``ok``, ``state``, ``error``); a refused one changes nothing."""
+    def request(self, verb: str, params: dict[str, Any] | None = None, built: Future | None = None) -> dict[str, Any]:
+        """Apply one command; always a reply (``ok``, ``state``, ``error``); a refused one changes nothing.
+
+        ``built``: for ``start``, its design already under way (:meth:`_design`)."""
         handler = getattr(self, f"_cmd_{verb}", None) if verb in VERBS else None
         if handler is None:
             return make_reply(self.state, CommandError("verb", " | ".join(VERBS), f"unknown verb {verb!r}"))
         if params is not None and not isinstance(params, dict):
             return make_reply(self.state, CommandError("params", "one JSON object", f"{type(params).__name__}"))
         try:
-            data = handler(dict(params or {}))
+            data = handler(dict(params or {}), built) if built is not None else handler(dict(params or {}))
         except (ParameterError, CommandError) as exc:
             return make_reply(self.state, exc)
         except StateError as exc:
@@ -331,15 +337,26 @@ class Service:
         self.guard = Guard(baseline=self.guard.baseline)
         self._ramp_to(Transition(comp, self._running_state(comp), method))
 
-    def _cmd_start(self, params: dict) -> dict:
+    def _design(self, method: str, params: dict) -> Future:
+        """:func:`registry.build` on the design thread: a design may take seconds (ARC's margins on the fitted
+        model and its uncertainty corners: 2 s here) and the link must be served meanwhile, or the drive's
+        watchdog trips (1 s)."""
+        if self._designer is None:
+            self._designer = ThreadPoolExecutor(1, thread_name_prefix="hil-design")
+        return self._designer.submit(registry.build, method, self.info, self.loop.lookahead, params, self.model)
+
+    def _cmd_start(self, params: dict, built: Future | None = None) -> dict:
         method = params.pop("method", None)
         restore = params.pop("restore", True)
         if not isinstance(restore, bool):
             raise ParameterError("restore", restore, "true | false")
         if not isinstance(method, str) or method not in registry.methods():
             raise ParameterError("method", method, " | ".join(registry.methods()))
+        design = built or self._design(method, params)
+        if not design.done() and not self._serving:  # a caller outside run(): the link is served meanwhile
+            self.run(until=lambda s: design.done())
         try:
-            comp = registry.build(method, self.info, self.loop.lookahead, params, self.model)  # nothing changed yet
+            comp = design.result()  # nothing changed yet
         except ParameterError:
             raise
         except Exception as exc:  # noqa: BLE001 - a value the method's checks did not foresee
@@ -725,11 +742,27 @@ class Service:
         self._commission()
         if self.commands is not None:
             for pending in self.commands.pending():
-                pending.reply(self.request(pending.command.verb, pending.command.params))
+                cmd = pending.command
+                if cmd.verb == "start" and cmd.params.get("method") in registry.methods():
+                    params = {k: v for k, v in cmd.params.items() if k not in ("method", "restore")}
+                    self._designing.append((pending, self._design(cmd.params["method"], params)))
+                else:
+                    pending.reply(self.request(cmd.verb, cmd.params))
+            for waiting in [w for w in self._designing if w[1].done()]:  # answered once designed
+                self._designing.remove(waiting)
+                pending, design = waiting
+                pending.reply(self.request("start", pending.command.params, built=design))
         return self._advance() or self._stop_now
 
     def run(self, seconds: float | None = None, until=None) -> None:
         """Serve until ``seconds`` pass or ``until(service)`` is true; faults are survived, not raised."""
+        serving, self._serving = self._serving, True
+        try:
+            self._serve(seconds, until)
+        finally:
+            self._serving = serving
+
+    def _serve(self, seconds: float | None, until) -> None:
         t_end = None if seconds is None else time.perf_counter() + seconds
         self._stop_now = False
         self._until = until
@@ -764,6 +797,8 @@ class Service:
             return
         if self._autosaver is not None:
             self._autosaver.close()
+        if self._designer is not None:
+            self._designer.shutdown(wait=False, cancel_futures=True)
         self._try_save()
         self._closing = True
         try:

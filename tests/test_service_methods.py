@@ -1,0 +1,52 @@
+"""MFX-LMS and ARC through the service on a drive process, as an operator drives them: start, hold,
+resume, stop (the model is the emulator's truth here, to keep the run short: commissioning has its own tests)."""
+
+import numpy as np
+import pytest
+
+from hil.bench.harness import drive_process
+from hil.bench.truth import truth_model
+from hil.runtime.service import running_service
+
+pytestmark = pytest.mark.slow  # a drive process each
+
+
+@pytest.mark.parametrize("method, preset", [("mfxlms", "untuned-a"), ("arc", "perez2008")])
+def test_start_hold_resume_stop_through_the_service(method, preset):
+    with drive_process(preset, seed=1) as (_, url), running_service(url, model=truth_model(preset)) as svc:
+        n = svc.info.sectors
+        sent = []
+        svc.loop.on_injection = lambda k, ch, v: sent.append(v.copy())
+        svc.run(seconds=60, until=lambda s: len(s.history) >= 20)
+        baseline = svc.history[-1]["window_pes_3sigma_pct"]
+        reply = svc.request("start", {"method": method})
+        assert reply["ok"], reply
+        started = svc.status.revolution
+        # held early, while it still learns (MFX-LMS's step-size law stops adaptation by itself once converged)
+        svc.run(seconds=120, until=lambda s: s.state == "adapting" and s.loop.ramp.settled
+                and s.status.revolution >= started + 20)
+        assert svc.state == "adapting" and svc.status.method == method
+        comp = svc.loop.compensator
+        # hold: adaptation frozen, the learned state unchanged while the drive keeps running
+        assert svc.request("hold")["state"] == "holding" and comp.frozen
+        held, rev = comp.snapshot(), svc.status.revolution
+        svc.run(seconds=60, until=lambda s: s.status.revolution >= rev + 30)
+        now = comp.snapshot()
+        assert now == held, {k: (held[k], now[k]) for k in held if held[k] != now[k]}
+        assert svc.request("resume")["state"] == "adapting" and not comp.frozen
+        rev = svc.status.revolution
+        svc.run(seconds=120, until=lambda s: s.status.revolution >= rev + 30)
+        assert comp.snapshot() != held  # adapting again
+        svc.run(seconds=120, until=lambda s: s.status.revolution >= rev + 150)
+        # below the baseline by now (each method's own figures are its benches')
+        assert svc.history[-1]["window_pes_3sigma_pct"] < baseline, (svc.history[-1], baseline)
+        reply = svc.request("stop")
+        assert reply["ok"], reply
+        svc.run(seconds=60, until=lambda s: s.state == "stopped" and s.loop.ramp.gain == 0.0)
+        rev = svc.status.revolution
+        svc.run(seconds=60, until=lambda s: s.status.revolution >= rev + 2)
+        assert svc.state == "stopped"
+        faults = list(svc.faults)
+    assert not faults, faults  # no link fault on the way (a slow design at start once read as a dead drive)
+    x = np.concatenate(sent)
+    assert np.any(x != 0) and np.all(x[-n:] == 0)  # it injected, and is ramped out to zero
