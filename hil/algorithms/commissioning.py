@@ -3,8 +3,9 @@
 With the compensator's injection at zero it records a baseline (RRO per sector, the NRRO floor from
 the revolution-to-revolution spread, non-synchronous lines), then measures ``R`` (DAC channel) and
 ``S`` (REF channel) with the ``+x / -x`` multisines of :mod:`.identification`: at the rotation
-harmonics (the validation data) and on a grid four times finer (the fit data), and fits a
-pole-zero model of each path (:func:`hil.model.rational.fit_path`). As Graham & de Callafon
+harmonics (the validation data: a first shaped pass, its refinement, then the lines still above the
+line error measured again alone, all pooled by inverse variance) and on a grid four times finer (the fit
+data), and fits a pole-zero model of each path (:func:`hil.model.rational.fit_path`). As Graham & de Callafon
 measured S, Shahsavari et al. identified the secondary path and Pérez-Arancibia et al. designed
 from an identified model, every design here starts from this measurement, not from a preset.
 
