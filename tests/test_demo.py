@@ -67,7 +67,7 @@ def test_default_demo_table_every_iteration_over_one_window():
     rows = json.loads(out.stdout)["history"]
     assert [r["row"] for r in rows[:2]] == ["baseline", "identification"]
     iterations = [r["iteration"] for r in rows[2:]]
-    assert iterations == list(range(1, len(iterations) + 1)) and len(iterations) >= 5
+    assert iterations == list(range(len(iterations))) and len(iterations) >= 5
     for r in rows:
         assert 1 <= r["window_revolutions"] <= r["revolutions"], r
         if r["rro_3sigma_pct"] is not None and r["window_revolutions"] >= 2:

@@ -89,15 +89,22 @@ def _free(endpoint: str) -> str | None:
 #: seconds to wait for a started process to say it is ready
 READY_S = 120.0
 #: real time is offered for N drive/service pairs only where one pair runs lockstep at least
-#: CAPACITY x N / cores times real time: a pair is two busy processes, and 7/8 of the host is left for
-#: the stalls of a shared machine (ours)
-CAPACITY = 16.0
+#: CAPACITY x N / cores times real time (ours): lockstep at s x real time, a pair busies about 2 / s cores
+#: in real time, and N of them are to take at most a sixth of the host (the rest is for a shared machine's
+#: stalls). Measured on a 2-core VM: one pair at 4.5-4.8 x held real time in 2 of 4 runs (ILC at 1.01 x the
+#: floor; the others: a watchdog trip, an identification that late injections left without an answer);
+#: at 1.6 x, while another job ran both cores, 170,000 samples were late in a minute
+CAPACITY = 12.0
 CHECK_REVOLUTIONS = 300
+#: the check's look-ahead: enough batches in flight that the pair's compute, not the link's round trip,
+#: sets its speed (at one revolution, lockstep graham2006 runs ~3x real time on a quiet host, at five ~20x)
+LOOKAHEAD_REVOLUTIONS = 5
 
 
 def lockstep_speed(preset: str) -> float:
-    """How many times real time one drive/compensator pair runs in lockstep on this host now (look-ahead one
-    revolution, zero injection; timed from its first revolution to its last, the processes' start excluded)."""
+    """How many times real time one drive/compensator pair runs in lockstep on this host now (zero injection,
+    look-ahead ``LOOKAHEAD_REVOLUTIONS``; timed from its first revolution to its last, the processes' start
+    excluded)."""
     from firmware_sim.preset import load_preset  # the emulator: imported only when checking
     from hil.algorithms.base import ZeroInjection
 
@@ -105,7 +112,7 @@ def lockstep_speed(preset: str) -> float:
 
     p = load_preset(preset)
     times: list[float] = []
-    lockstep_run(preset, ZeroInjection, CHECK_REVOLUTIONS, p.sectors, timeout_s=120.0,
+    lockstep_run(preset, ZeroInjection, CHECK_REVOLUTIONS, LOOKAHEAD_REVOLUTIONS * p.sectors, timeout_s=120.0,
                  on_revolution=lambda rev, pes, comp: times.append(time.perf_counter()))
     return (len(times) - 1) * p.sectors / p.fs_hz / max(times[-1] - times[0], 1e-9)
 

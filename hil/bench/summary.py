@@ -17,28 +17,35 @@ def floor_pes_3sigma_pct(preset: str, seed: int, last_revolution: int, revolutio
 
 
 def iteration_table(history: list[dict], preset: str, seed: int) -> dict:
-    """The baseline, the identification and one row per ILC table (``iteration``), from the service's stats.
+    """The baseline, the identification and one row per ILC table, from the service's stats.
 
-    Each row's PES, RRO and NRRO 3-sigma are over one stated window: ``window_revolutions`` of the
-    service's statistics at the row's last revolution (the baseline's last revolutions; the
-    revolutions of the row's table, :meth:`~hil.algorithms.base.Compensator.table_since`), so
-    ``PES^2 ~ RRO^2 + NRRO^2``. The identification excites instead of holding a table: its row
-    gives only the PES 3-sigma over all its revolutions.
+    ``iteration k`` is the k-th table held after the identification (the table after k updates; 0 the
+    one the identification left). Each row's PES, RRO and NRRO 3-sigma are over one stated window:
+    ``window_revolutions`` of the service's statistics at the row's last revolution (the baseline's last
+    revolutions; the revolutions its table was in effect, ``table_revolution`` in the stats), so
+    ``PES^2 ~ RRO^2 + NRRO^2``. The identification excites instead of holding a table: its row gives only
+    the PES 3-sigma over all its revolutions.
     """
-    rows: dict[tuple[int, int], list[dict]] = {}  # (order, iteration) -> its revolutions
+    rows: list[tuple[str, list[dict]]] = []  # (kind, its revolutions), in order
     for h in history:
-        if h["state"] == "idle":
-            rows.setdefault((0, 0), []).append(h)
-        elif h["state"] == "identifying":
-            rows.setdefault((1, 0), []).append(h)
-        elif h["state"] == "learning" and h["internals"].get("iteration") is not None:
-            rows.setdefault((2, int(h["internals"]["iteration"])), []).append(h)
-    table = []
-    for order, iteration in sorted(rows):
-        revs, last = rows[order, iteration], rows[order, iteration][-1]
-        row = {"row": ("baseline", "identification", "iteration")[order],
-               "iteration": iteration if order == 2 else None, "revolutions": len(revs)}
-        if order == 1:
+        kind = {"idle": "baseline", "identifying": "identification", "learning": "iteration"}.get(h["state"])
+        if kind is None:
+            continue
+        same = rows and rows[-1][0] == kind and (kind != "iteration" or rows[-1][1][-1].get("table_revolution")
+                                                 == h.get("table_revolution"))
+        if same:
+            rows[-1][1].append(h)
+        elif kind == "baseline" and any(k == "baseline" for k, _ in rows):
+            continue  # idle again after learning: not a baseline
+        else:
+            rows.append((kind, [h]))
+    table, tables = [], 0
+    for kind, revs in rows:
+        last = revs[-1]
+        row = {"row": kind, "iteration": None, "revolutions": len(revs)}
+        if kind == "iteration":
+            row["iteration"], tables = tables, tables + 1
+        if kind == "identification":
             row |= {"window_revolutions": len(revs),
                     "pes_3sigma_pct": round(float(np.sqrt(np.mean([r["pes_3sigma_pct"] ** 2 for r in revs]))), 4),
                     "rro_3sigma_pct": None, "nrro_3sigma_pct": None,

@@ -568,11 +568,13 @@ class Service:
         table = None if comp is None else comp.table_since(rev * self.info.sectors)
         # RRO and NRRO over one table's revolutions only: a window across a table change counts the
         # change as NRRO
-        window = self.acc.stats(None if table is None else -(-table // self.info.sectors))
+        since = None if table is None else -(-table // self.info.sectors)
+        window = self.acc.stats(since)
         one = three_sigma_pct(pes)
         stats = {"revolution": rev, "pes_3sigma_pct": one, "rro_3sigma_pct": window["rro_3sigma_pct"],
                  "nrro_3sigma_pct": window["nrro_3sigma_pct"], "max_abs_pes_pct": window["max_abs_pes_pct"],
                  "window_pes_3sigma_pct": window["pes_3sigma_pct"], "window_revolutions": window["revolutions"],
+                 "table_revolution": since,
                  "state": self.state,
                  "method": self.status.method,
                  "harmonics_pct": harmonic_amplitudes(pes, min(10, self.info.sectors // 2))[1:].tolist(),

@@ -19,7 +19,8 @@ The fields the monitor reads:
 - state: ``state`` (str), ``method`` (str or null), ``params`` (dict)
 - stats: ``revolution``, ``pes_3sigma_pct`` (that revolution), ``rro_3sigma_pct``, ``nrro_3sigma_pct`` and
   ``window_pes_3sigma_pct`` over the last ``window_revolutions`` (a sliding window, or the revolutions of
-  the injection table in effect, ``Compensator.table_since``), ``internals`` (dict of numbers,
+  the injection table in effect since revolution ``table_revolution``, ``Compensator.table_since``; ``null``
+  where none is held), ``internals`` (dict of numbers,
   ``Compensator.internals()``)
 - link: ``late``, ``lost``, ``clamped``, ``lookahead``
 - alarm: ``level``, ``message``
