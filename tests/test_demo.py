@@ -56,10 +56,11 @@ def test_demo_two_drives_in_one_monitor_and_final_near_the_floor():
 
 @pytest.mark.slow
 def test_default_demo_table_every_iteration_over_one_window():
-    # README's default demo (real time, one drive), short: the table lists the baseline, the ILC's
-    # identification and every table it learned, in order; each row's figures are over one stated
-    # window, so PES^2 = RRO^2 + NRRO^2 (1 - 1/(N M)) exactly for the estimators of hil.algorithms.stats,
-    # up to RRO's clipping at zero (a few % of NRRO^2)
+    # README's default demo (real time where this host allows, one drive), short: the table lists the
+    # baseline, the ILC's identification and every table it learned, in order; each row's figures are over
+    # one stated window of M revolutions, so for the estimators of hil.algorithms.stats
+    # PES^2 = RRO^2 + NRRO^2 (1 - 1/(N M)) exactly, except where RRO's estimate is clipped at zero: then
+    # PES^2 lies between (M - 1) / M and 1 times NRRO^2
     ep = free_endpoint()
     out = subprocess.run([sys.executable, "-m", "hil.cli", "demo", "--seconds", "12", "--json", "--router", ep],
                          capture_output=True, text=True, timeout=300)
@@ -70,6 +71,7 @@ def test_default_demo_table_every_iteration_over_one_window():
     assert iterations == list(range(len(iterations))) and len(iterations) >= 5
     for r in rows:
         assert 1 <= r["window_revolutions"] <= r["revolutions"], r
-        if r["rro_3sigma_pct"] is not None and r["window_revolutions"] >= 2:
-            split = r["rro_3sigma_pct"] ** 2 + r["nrro_3sigma_pct"] ** 2
-            assert abs(r["pes_3sigma_pct"] ** 2 / split - 1) < 0.1, r
+        m = r["window_revolutions"]
+        if r["rro_3sigma_pct"] is not None and m >= 2:
+            ratio = r["pes_3sigma_pct"] ** 2 / (r["rro_3sigma_pct"] ** 2 + r["nrro_3sigma_pct"] ** 2)
+            assert 1 - 1 / m - 0.01 <= ratio <= 1.01, (ratio, r)

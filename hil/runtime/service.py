@@ -56,6 +56,8 @@ from .safety import SafetyLimits
 RUNNING = ("identifying", "learning", "adapting")
 #: parameters of the ``commission`` verb: the :class:`Budget` fields and the excitation's largest amplitude
 COMMISSION_PARAMS = ("pes_3sigma_ratio", "pes_abs_max_track", "seconds", "baseline_revolutions", "amplitude")
+#: a design not done by then is waited for while the link is served (a refusal of bad parameters is faster)
+QUICK_DESIGN_S = 0.2
 HISTORY_LIMIT = 4096  #: revolutions of per-revolution stats kept in :attr:`Service.history` (~1 KB each)
 
 
@@ -353,6 +355,8 @@ class Service:
         if not isinstance(method, str) or method not in registry.methods():
             raise ParameterError("method", method, " | ".join(registry.methods()))
         design = built or self._design(method, params)
+        with contextlib.suppress(TimeoutError):
+            design.exception(timeout=QUICK_DESIGN_S)  # bad parameters are refused at once, nothing served
         if not design.done() and not self._serving:  # a caller outside run(): the link is served meanwhile
             self.run(until=lambda s: design.done())
         try:
