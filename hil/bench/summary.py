@@ -8,8 +8,11 @@ from firmware_sim.drive import EmulatedDrive
 from firmware_sim.preset import load_preset
 from hil.algorithms.stats import pes_stats
 
+#: the final PES 3-sigma is over this many last revolutions, as the floor's
+FINAL_REVOLUTIONS = 16
 
-def floor_pes_3sigma_pct(preset: str, seed: int, last_revolution: int, revolutions: int = 16) -> float:
+
+def floor_pes_3sigma_pct(preset: str, seed: int, last_revolution: int, revolutions: int = FINAL_REVOLUTIONS) -> float:
     """PES 3-sigma of the floor run (same seed, repeatable content off) over the given revolutions."""
     p = load_preset(preset)
     pes = EmulatedDrive(p, seed=seed, repeatable=False).run((last_revolution + 1) * p.sectors)
@@ -58,6 +61,10 @@ def iteration_table(history: list[dict], preset: str, seed: int) -> dict:
     last = history[-1]["revolution"] if history else 0
     return {"method": "ilc", "preset": preset, "seed": seed,
             "baseline_pes_3sigma_pct": table[0]["pes_3sigma_pct"] if table and table[0]["row"] == "baseline" else None,
-            "final_pes_3sigma_pct": history[-1]["window_pes_3sigma_pct"] if history else None,
+            # over the run's last FINAL_REVOLUTIONS whatever their tables (a table's own window can be one
+            # revolution long right after a switch: its 3-sigma scatters by 10 %)
+            "final_pes_3sigma_pct": round(float(np.sqrt(np.mean([h["pes_3sigma_pct"] ** 2
+                                                                 for h in history[-FINAL_REVOLUTIONS:]]))), 4)
+            if history else None,
             "floor_pes_3sigma_pct": round(floor_pes_3sigma_pct(preset, seed, last), 4),
             "revolutions": last, "history": table}
