@@ -511,9 +511,28 @@ def _link_error(exc: BaseException) -> str | None:
     return None
 
 
+class _BenchProgress(logging.Formatter):
+    """``[bench <name>] message``: the benches' progress records (``hil.bench.progress``) on stderr."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        return f"[bench {record.name.rsplit('.', 1)[-1]}] {record.getMessage()}"
+
+
+def _show_progress() -> None:
+    """One stderr handler for the benches' progress (stdout stays for results), installed once."""
+    bench = logging.getLogger("hil.bench")
+    if not any(isinstance(h.formatter, _BenchProgress) for h in bench.handlers):
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(_BenchProgress())
+        bench.addHandler(handler)
+    bench.setLevel(logging.INFO)
+    bench.propagate = False
+
+
 def _main(argv: list[str]) -> int:
     warnings.simplefilter("ignore")
     logging.getLogger("can").setLevel(logging.ERROR)
+    _show_progress()
     if argv[:1] == ["ctl"]:  # options and key=value pairs intermixed: parsed by ctl itself
         from hil.commands.client import add_ctl_args, ctl_main
         from hil.telemetry.zenoh_config import cli_args

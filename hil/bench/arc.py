@@ -32,7 +32,6 @@ answer the drive replaces by zeros is a model error for the feedback estimator.
 
 from __future__ import annotations
 
-import sys
 import time
 
 import numpy as np
@@ -49,6 +48,7 @@ from hil.algorithms.stats import pes_stats
 from hil.core import ParameterError
 from hil.runtime.loop import LinkFault
 
+from . import progress
 from .harness import drive_process, lockstep_run, serve_tail
 from .product import bench_model, oracle_comparison
 from .truth import truth_model
@@ -62,8 +62,7 @@ ROWS = {"no_q": ("none", 0, {}), "qrrls_16": ("qrrls", 16, PAPER), "qrrls_64": (
 REALTIME = {"adapt": "qrrls", "n_q": 64, "rows_per_update": 1}
 
 
-def _progress(msg: str) -> None:
-    print(f"[bench arc] {msg}", file=sys.stderr, flush=True)
+_progress = progress("arc")
 
 
 def _three_sigma(revs: np.ndarray, tail: int) -> float:

@@ -23,7 +23,6 @@ is reported with its reason, not raised.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from typing import Any
 
@@ -33,6 +32,7 @@ from firmware_sim.model import DriveModel
 from firmware_sim.preset import known_presets, load_preset
 from hil.model.drive_model import DriveModelFile
 
+from . import progress
 from .truth import floor_run, truth_lines
 
 #: acceptance tolerances of the commissioning issue
@@ -45,8 +45,7 @@ SECONDS = 120.0
 SETS = ("below_bandwidth", "all", "where_s_above_0_3")
 
 
-def _progress(msg: str) -> None:
-    print(f"[bench commission] {msg}", file=sys.stderr, flush=True)
+_progress = progress("commission")
 
 
 def crossover_hz(m: DriveModel) -> float:

@@ -57,6 +57,7 @@ from hil.runtime.recording import load_run
 from hil.runtime.safety import SafetyLimits
 from hil.runtime.service import FaultPolicy, Service
 
+from . import progress
 from .harness import drive_process
 
 PRESET = "graham2006"
@@ -71,8 +72,7 @@ HEARTBEAT_ID = codec.database().get_message_by_name("COMP_HEARTBEAT").frame_id
 LINK_KINDS = ("loss", "duplicate", "reorder", "corrupt_seq", "corrupt_length", "corrupt_id", "stall")
 
 
-def _progress(msg: str) -> None:
-    print(f"[bench faults] {msg}", file=sys.stderr, flush=True)
+_progress = progress("faults")
 
 
 # ---- pieces -------------------------------------------------------------------------------------------

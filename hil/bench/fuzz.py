@@ -13,7 +13,6 @@ import dataclasses
 import json
 import math
 import re
-import sys
 import time
 import tomllib
 from typing import Any
@@ -25,6 +24,8 @@ from firmware_sim.preset import PRESET_DIR, Preset, PresetError, load_preset, pa
 from hil.commands.protocol import VERBS, Command, CommandError, parse_command
 from hil.core import Channel
 from hil.protocol import codec
+
+from . import progress
 
 
 def _hypothesis() -> Any:
@@ -289,5 +290,4 @@ def run_fuzz(examples: int, service=None) -> dict:
     return out
 
 
-def _progress(msg: str) -> None:
-    print(f"[bench faults] {msg}", file=sys.stderr, flush=True)
+_progress = progress("faults")

@@ -20,7 +20,6 @@ the one in effect when the stop rule ended learning) is then frozen and measured
 
 from __future__ import annotations
 
-import sys
 from typing import Any
 
 import numpy as np
@@ -37,6 +36,7 @@ from hil.protocol.codec import quantise
 from hil.protocol.link import Link
 from hil.runtime.loop import CompensatorLoop
 
+from . import progress
 from .harness import drive_process
 from .product import bench_model, oracle_comparison
 
@@ -44,8 +44,7 @@ SETTLE_REVOLUTIONS = 2  # revolutions skipped after engaging
 TARGET_ITERATION = 4  # the targets are read after this many iterations
 
 
-def _progress(msg: str) -> None:
-    print(f"[bench ilc] {msg}", file=sys.stderr, flush=True)
+_progress = progress("ilc")
 
 
 def true_rro(sensitivity: np.ndarray, rro: np.ndarray, table: np.ndarray) -> np.ndarray:

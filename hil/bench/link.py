@@ -8,7 +8,6 @@ sample (DRIVE_STATUS), over the samples it computed engaged.
 
 from __future__ import annotations
 
-import sys
 import time
 
 from firmware_sim.preset import load_preset
@@ -19,14 +18,14 @@ from hil.protocol.link import Link
 from hil.runtime.loop import CompensatorLoop, LinkFault
 from hil.runtime.priority import raise_priority, restore_priority
 
+from . import progress
 from .harness import drive_process, serve_tail
 
 #: look-ahead of the lockstep run: deeper pipelining between the two processes, same numbers
 LOCKSTEP_REVOLUTIONS = 5
 
 
-def _progress(msg: str) -> None:
-    print(f"[bench link] {msg}", file=sys.stderr, flush=True)
+_progress = progress("link")
 
 
 def _engaged_run(url: str, lookahead: int, revolutions: int | None, seconds: float | None) -> dict:

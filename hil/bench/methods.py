@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from typing import Any
 
 import numpy as np
@@ -24,6 +23,7 @@ from hil.algorithms.registry import build, methods
 from hil.algorithms.stats import pes_stats
 from hil.core import ParameterError
 
+from . import progress
 from .harness import drive_process, lockstep_run
 from .product import MODEL_SOURCES, bench_model
 from .truth import floor_run
@@ -34,8 +34,7 @@ UNTUNED = ("untuned-a", "untuned-b", "untuned-c")
 TARGET_OVER_FLOOR = 1.15
 
 
-def _progress(msg: str) -> None:
-    print(f"[bench methods] {msg}", file=sys.stderr, flush=True)
+_progress = progress("methods")
 
 
 def _three_sigma(revs: np.ndarray) -> float:

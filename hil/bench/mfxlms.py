@@ -29,8 +29,6 @@ draws the paper's figures (:mod:`hil.bench.mfxlms_plots`).
 
 from __future__ import annotations
 
-import sys
-
 import numpy as np
 
 from firmware_sim.drive import EmulatedDrive
@@ -42,6 +40,7 @@ from hil.algorithms.registry import build
 from hil.algorithms.stats import three_sigma_pct
 from hil.runtime.loop import LinkFault
 
+from . import progress
 from .harness import drive_process, lockstep_run
 from .product import bench_model, oracle_comparison
 
@@ -51,8 +50,7 @@ PARAMETER_TOLERANCE = 0.1  # parameters settled: within 10 % (norm) of their val
 IDENTIFY_REVOLUTIONS = 7  # the paper's initialisation period before harmonics 81-190 (Fig. 8)
 
 
-def _progress(msg: str) -> None:
-    print(f"[bench mfxlms] {msg}", file=sys.stderr, flush=True)
+_progress = progress("mfxlms")
 
 
 def _first_settled(series: np.ndarray, limit: np.ndarray, start: int, end: int) -> int | None:

@@ -20,6 +20,7 @@ from hil.runtime.service import running_service
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.zenoh_config import free_endpoint, session_config
 
+from . import progress
 from .harness import drive_process
 
 SUBSCRIBER = """
@@ -31,8 +32,7 @@ with zenoh.open(session_config("peer", connect=["{ep}"])) as s:
     time.sleep({seconds})
 """
 
-def _progress(msg: str) -> None:
-    print(f"[bench telemetry] {msg}", file=sys.stderr, flush=True)
+_progress = progress("telemetry")
 
 
 def _run(seconds: float, subscriber_stall: float | None, preset: str) -> dict:
