@@ -19,6 +19,11 @@ def floor_pes_3sigma_pct(preset: str, seed: int, last_revolution: int, revolutio
     return pes_stats(pes.reshape(-1, p.sectors)[-revolutions:])["pes_3sigma_pct"]
 
 
+def _combined_3sigma(revs: list[dict]) -> float:
+    """The PES 3-sigma of several revolutions' stats, their variances averaged."""
+    return round(float(np.sqrt(np.mean([r["pes_3sigma_pct"] ** 2 for r in revs]))), 4)
+
+
 def iteration_table(history: list[dict], preset: str, seed: int) -> dict:
     """The baseline, the identification and one row per ILC table, from the service's stats.
 
@@ -50,7 +55,7 @@ def iteration_table(history: list[dict], preset: str, seed: int) -> dict:
             row["iteration"], tables = tables, tables + 1
         if kind == "identification":
             row |= {"window_revolutions": len(revs),
-                    "pes_3sigma_pct": round(float(np.sqrt(np.mean([r["pes_3sigma_pct"] ** 2 for r in revs]))), 4),
+                    "pes_3sigma_pct": _combined_3sigma(revs),
                     "rro_3sigma_pct": None, "nrro_3sigma_pct": None,
                     "max_abs_pes_pct": max(r["max_abs_pes_pct"] for r in revs)}
         else:
@@ -63,8 +68,6 @@ def iteration_table(history: list[dict], preset: str, seed: int) -> dict:
             "baseline_pes_3sigma_pct": table[0]["pes_3sigma_pct"] if table and table[0]["row"] == "baseline" else None,
             # over the run's last FINAL_REVOLUTIONS whatever their tables (a table's own window can be one
             # revolution long right after a switch: its 3-sigma scatters by 10 %)
-            "final_pes_3sigma_pct": round(float(np.sqrt(np.mean([h["pes_3sigma_pct"] ** 2
-                                                                 for h in history[-FINAL_REVOLUTIONS:]]))), 4)
-            if history else None,
+            "final_pes_3sigma_pct": _combined_3sigma(history[-FINAL_REVOLUTIONS:]) if history else None,
             "floor_pes_3sigma_pct": round(floor_pes_3sigma_pct(preset, seed, last), 4),
             "revolutions": last, "history": table}

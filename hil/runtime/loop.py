@@ -129,7 +129,6 @@ class CompensatorLoop:
         self.pes_received = 0  # end of the furthest PES batch placed
         self.status_sample = 0  # pes_next when the last DRIVE_STATUS arrived (the drive's heartbeat)
         self.last_value = 0.0
-        self._asked = np.zeros(n)
         #: why the compensator raised (it was replaced by a :class:`Replay`), for the service to act on
         self.method_error: str | None = None
         self.heartbeat_counter = 0

@@ -347,13 +347,19 @@ class Service:
             self._designer = ThreadPoolExecutor(1, thread_name_prefix="hil-design")
         return self._designer.submit(registry.build, method, self.info, self.loop.lookahead, params, self.model)
 
-    def _cmd_start(self, params: dict, built: Future | None = None) -> dict:
-        method = params.pop("method", None)
-        restore = params.pop("restore", True)
+    @staticmethod
+    def _start_params(params: dict) -> tuple[str, bool, dict]:
+        """``start``'s method, its restore flag and the method's own parameters, checked (``params`` untouched)."""
+        rest = dict(params)
+        method, restore = rest.pop("method", None), rest.pop("restore", True)
         if not isinstance(restore, bool):
             raise ParameterError("restore", restore, "true | false")
         if not isinstance(method, str) or method not in registry.methods():
             raise ParameterError("method", method, " | ".join(registry.methods()))
+        return method, restore, rest
+
+    def _cmd_start(self, params: dict, built: Future | None = None) -> dict:
+        method, restore, params = self._start_params(params)
         design = built or self._design(method, params)
         with contextlib.suppress(TimeoutError):
             design.exception(timeout=QUICK_DESIGN_S)  # bad parameters are refused at once, nothing served
@@ -749,11 +755,12 @@ class Service:
         if self.commands is not None:
             for pending in self.commands.pending():
                 cmd = pending.command
-                if cmd.verb == "start" and cmd.params.get("method") in registry.methods():
-                    params = {k: v for k, v in cmd.params.items() if k not in ("method", "restore")}
-                    self._designing.append((pending, self._design(cmd.params["method"], params)))
-                else:
-                    pending.reply(self.request(cmd.verb, cmd.params))
+                if cmd.verb == "start":
+                    with contextlib.suppress(ParameterError):  # else refused at once, below
+                        method, _, params = self._start_params(cmd.params)
+                        self._designing.append((pending, self._design(method, params)))
+                        continue
+                pending.reply(self.request(cmd.verb, cmd.params))
             for waiting in [w for w in self._designing if w[1].done()]:  # answered once designed
                 self._designing.remove(waiting)
                 pending, design = waiting
