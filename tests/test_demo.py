@@ -67,8 +67,10 @@ def test_default_demo_table_every_iteration_over_one_window():
     assert out.returncode == 0, out.stderr[-2000:]
     rows = json.loads(out.stdout)["history"]
     assert [r["row"] for r in rows[:2]] == ["baseline", "identification"]
-    iterations = [r["iteration"] for r in rows[2:]]
-    assert iterations == list(range(len(iterations))) and len(iterations) >= 5
+    # every table in order (a real-time fault may add an identification row between them: it is no table)
+    iterations = [r["iteration"] for r in rows[2:] if r["row"] == "iteration"]
+    assert iterations == list(range(len(iterations))) and len(iterations) >= 5, rows
+    assert all(r["row"] in ("iteration", "identification") for r in rows[2:]), rows
     for r in rows:
         assert 1 <= r["window_revolutions"] <= r["revolutions"], r
         m = r["window_revolutions"]
