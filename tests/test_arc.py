@@ -13,7 +13,8 @@ from firmware_sim.drive import drive_info
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
 from hil.algorithms.arc import ArcCompensator, ShapedQuantiser, noise_shaping_filter, wiener_q
-from hil.algorithms.repetitive import Plant, loop_margins, margin_grid, output_sensitivity, plant_from_model
+from hil.algorithms.margins import loop_margins, margin_grid
+from hil.algorithms.repetitive import Plant, output_sensitivity, plant_from_model
 from hil.core import Channel, ParameterError
 from hil.model.response import FrequencyResponse
 from tests.test_repetitive import expanded_k_o
@@ -457,3 +458,27 @@ def test_qrrls_learns_the_wiener_q(model, info, short, margin_weight):
         assert np.sqrt(got / best) < 1.01 and pm < 27.0  # the waterbed costs phase margin (measured 22.6 deg)
     else:  # the penalty keeps the phase margin of Q = 0 (31.1 deg) above the paper's 29.5 deg
         assert pm > 29.5 and np.sqrt(got / best) < 1.04  # measured 30.6 deg, 1.030
+
+
+def test_margin_guard_keeps_the_floor_while_q_adapts(model, info, short):
+    """Unpenalised, the adapted Q costs phase margin (22.6 deg above); guarded it stays above the paper's 29.5."""
+    spectrum = noise_spectrum(model)
+    comp = ArcCompensator(info, 5, short, periods=PERIODS, adapt="qrrls", n_q=64, shaping=None,
+                          margin_weight=0.0, margin_models=[model], margin_floor=(1.48, 29.5),
+                          margin_check_revolutions=4)
+    none = predicted_variance(comp.design, lambda f: 0 * f, spectrum)
+    d_out, force = coloured_force(14040, 10)
+    run_loop(comp, model, d_out, force)
+    pm = loop_margins(comp.design, model, q_response=comp.q_response(margin_grid(comp.design))).phase_deg
+    assert 29.5 < abs(pm) < 30.5  # held at the floor (loop_margins: an independent evaluation)
+    assert comp.guard.limited > 0 and comp.internals()["worst_phase_margin_deg"] == pytest.approx(abs(pm), abs=1e-6)
+    # Q still helps where the floor allows it (measured: 3-sigma below Q = 0's)
+    assert predicted_variance(comp.design, comp.q_response, spectrum) < 0.98 * none
+
+
+def test_margin_guard_refuses_a_design_below_the_floor_naming_the_drives_own_margins(model, info, short):
+    with pytest.raises(ParameterError, match="drive's own loop is below the floor") as err:
+        ArcCompensator(info, 5, short, periods=PERIODS, margin_models=[model], margin_floor=(1.48, 40.0))
+    # the drive alone: 33.9 deg (test_repetitive.test_margins); the design with Q = 0: 31.07 deg (README)
+    assert "'drive_own_phase_margin_deg': 33.9" in str(err.value)
+    assert "'phase_margin_deg': 31.07" in str(err.value)

@@ -10,15 +10,14 @@ import scipy.signal
 
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
+from hil.algorithms.margins import frequency_margins, loop_margins
 from hil.algorithms.repetitive import (
     Plant,
     RepetitiveFilter,
     SosFilter,
     design_repetitive,
-    frequency_margins,
     hann_q0,
     learning_weight,
-    loop_margins,
     minimum_variance_floor,
     output_sensitivity,
     plant_from_frequency_response,

@@ -48,7 +48,12 @@ of its ref. [16]):
   the estimator (so ``w_hat`` stays the true disturbance when the model is
   exact); clipped samples are counted, and DAC-saturation events the runtime
   reports through :meth:`ArcCompensator.report_saturation` are counted and shrink
-  ``theta`` by ``saturation_backoff``.
+  ``theta`` by ``saturation_backoff``;
+- margins (given ``margin_models``, the fitted model and its uncertainty corners): the design is
+  refused unless its gain and phase margins on every model exceed ``margin_floor`` (the paper's
+  check of its fixed designs), and while ``Q`` adapts the adaptive filter's estimate is applied
+  only every ``margin_check_revolutions``, and only as far as the margins stay above the floor
+  (:class:`~.margins.MarginGuard`); the unguarded Wiener ``Q`` of perez2008 leaves 25 deg.
 """
 
 from __future__ import annotations
@@ -64,6 +69,7 @@ from hil.model.response import FrequencyResponse
 
 from .adaptive_filters import InverseQrRls, Nlms
 from .base import Compensator, Injection
+from .margins import MARGIN_FLOOR, LoopFamily, MarginGuard
 from .repetitive import (
     InternalModel,
     Plant,
@@ -224,6 +230,10 @@ class ArcCompensator(Compensator):
         defaults 0.15 and ``(fs/24, fs/6)`` (390-1560 Hz): on perez2008 at ``L = 5`` the adapted
         ``Q`` then keeps a phase margin of about 30.6 deg (22-25 deg without), for 3 % more 3-sigma
     saturation_backoff : factor in (0, 1] applied to ``theta`` per saturation report
+    margin_models : models with ``plant_response`` and ``controller_response`` [Hz] (the fitted one
+        first, :func:`~.margins.uncertainty_corners`), or None: no margin check or guard
+    margin_floor : ``(gain margin dB, phase margin deg)`` the loop must exceed on every model
+    margin_check_revolutions : revolutions between admissions of the adapted ``Q`` (integer >= 1)
     """
 
     channel = Channel.DAC
@@ -236,7 +246,8 @@ class ArcCompensator(Compensator):
                  forgetting: float = 0.9999, delta: float = 10.0, rows_per_update: int | None = None,
                  q_bound: float | None = None, model_error: float = 0.2, margin_weight: float = 0.15,
                  margin_band_hz: tuple[float, float] | None = None, saturation_backoff: float = 0.5,
-                 fit_order: int = 10):
+                 fit_order: int = 10, margin_models: Sequence[Any] | None = None,
+                 margin_floor: Sequence[float] = MARGIN_FLOOR, margin_check_revolutions: int = 16):
         super().__init__(info, lookahead)
         plant = _plant_of(plant, self.lookahead, fit_order)
         if plant.lookahead != self.lookahead:
@@ -259,6 +270,13 @@ class ArcCompensator(Compensator):
         self.design: RepetitiveDesign = design_repetitive(
             plant, periods, gammas, q, cancel_radius, learning_gain, weights)
         self.adapt, self.n_q, self.backoff = adapt, int(n_q), float(saturation_backoff)
+        if int(margin_check_revolutions) != margin_check_revolutions or margin_check_revolutions < 1:
+            raise ParameterError("margin_check_revolutions", margin_check_revolutions, "integer >= 1")
+        self._check_every = int(margin_check_revolutions)
+        self._revolution_samples = 0
+        self._since_check = 0
+        self.guard = None if margin_models is None else MarginGuard(
+            LoopFamily(self.design, margin_models, q_taps=self.n_q + 1), tuple(margin_floor))
         if rows_per_update is not None and (int(rows_per_update) != rows_per_update or rows_per_update < 1):
             raise ParameterError("rows_per_update", rows_per_update, "None or an integer >= 1")
         self.rows_per_update = None if rows_per_update is None else int(rows_per_update)
@@ -365,17 +383,21 @@ class ArcCompensator(Compensator):
         roots = (-c1[ok] + np.sqrt(c1[ok] ** 2 - 4 * c2[ok] * c0[ok])) / (2 * c2[ok])
         return float(min(1.0, np.min(roots))), peak
 
-    def _set_theta(self, theta: np.ndarray) -> None:
-        """Project into the coefficient ball, then scale to the robustness bound (31)."""
+    def _bounded(self, theta: np.ndarray) -> np.ndarray:
+        """Projected into the coefficient ball, then scaled to the robustness bound (31)."""
         norm = float(np.linalg.norm(theta))
         if norm > self.q_bound:
             theta = theta * (self.q_bound / norm)
         scale, _ = self._t_scale(theta)
-        if scale < 1.0:
-            theta = theta * (scale * (1 - 1e-9))
-        self.theta = theta
+        return theta * (scale * (1 - 1e-9)) if scale < 1.0 else theta
+
+    def _set_theta(self, theta: np.ndarray, anchor: np.ndarray | None = None) -> None:
+        """Bound ``theta``, make it the adaptive filter's, and apply it (through the margin guard from ``anchor``)."""
+        theta = self._bounded(theta)
         if self.filter is not None:
             self.filter.weights[:] = theta
+        self.theta = theta if self.guard is None else self.guard.admit(
+            self.theta if anchor is None else anchor, theta)
 
     def report_saturation(self, events: int) -> None:
         """DAC-saturation events seen by the drive since the last report (counted; shrink ``theta``)."""
@@ -383,7 +405,7 @@ class ArcCompensator(Compensator):
             raise ParameterError("events", events, ">= 0")
         if events:
             self.saturations += int(events)
-            self._set_theta(self.theta * self.backoff)
+            self._set_theta(self.theta * self.backoff, anchor=np.zeros_like(self.theta))
 
     # ------------------------------------------------------------------ loop
     def process(self, first_sample: int, pes: np.ndarray) -> Injection:
@@ -422,7 +444,7 @@ class ArcCompensator(Compensator):
             self._psi.push(psi)
             phi = self._psi.window(start, n, taps)
             self._psi_power += 0.01 * (float(np.mean(psi * psi)) - self._psi_power)
-            error = desired - phi @ self.theta
+            error = desired - phi @ (self.theta if self.filter is None else self.filter.weights)
             self._error_power += 0.01 * (float(np.mean(error * error)) - self._error_power)
             if not self.frozen and np.all(np.isfinite(error)):
                 rows = slice(None) if self.rows_per_update is None else slice(-self.rows_per_update, None)
@@ -435,8 +457,30 @@ class ArcCompensator(Compensator):
                             self._penalty_rows_due = 0
                 else:
                     self.filter.update(phi[rows], error[rows])
-                self._set_theta(self.filter.weights.copy())
+                self._adapted(n)
         return v
+
+    def _adapted(self, samples: int) -> None:
+        """After an update: bound the filter's estimate and apply it, or (guarded) admit it over revolutions.
+
+        Guarded, one unit of an admission (:meth:`~.margins.MarginGuard.step`, about 1 ms) runs per
+        revolution: one starts every ``margin_check_revolutions`` (or when the last one ends).
+        """
+        if self.guard is None:
+            self._set_theta(self.filter.weights.copy())
+            return
+        self.filter.weights[:] = self._bounded(self.filter.weights)
+        self._revolution_samples += samples
+        if self._revolution_samples < self.info.sectors:
+            return
+        self._revolution_samples -= self.info.sectors
+        self._since_check += 1
+        if not self.guard.busy and self._since_check >= self._check_every:
+            self._since_check = 0
+            self.guard.start(self.theta, self.filter.weights.copy())
+        admitted = self.guard.step()
+        if admitted is not None:
+            self.theta = admitted
 
     # ------------------------------------------------------------------ persistence, telemetry
     def _identity(self) -> dict[str, Any]:
@@ -466,7 +510,7 @@ class ArcCompensator(Compensator):
             raise ParameterError("state.theta", f"shape {theta.shape}", f"{self.theta.size} finite values")
         if self.filter is not None and state.get("adapt") == self.adapt and "adaptive_filter" in state:
             self.filter.set_state(state["adaptive_filter"])
-        self._set_theta(theta)
+        self._set_theta(theta, anchor=np.zeros_like(self.theta))
         self.saturations = int(state.get("saturations", 0))
         self.clipped = int(state.get("clipped", 0))
         self._reset_signals()
@@ -478,8 +522,9 @@ class ArcCompensator(Compensator):
         return np.exp(-1j * th[:, None] * np.arange(self.n_q + 1)[None, :]) @ self.theta
 
     def internals(self) -> dict[str, Any]:
+        guard = {} if self.guard is None else {**self.guard.margins, "margin_limited": self.guard.limited}
         return {
-            **getattr(self, "margins", {}),  # the design's, on the commissioned model (registry.build)
+            **guard,  # the applied Q's, on the fitted model and its uncertainty corners
             "q_norm": float(np.linalg.norm(self.theta)),
             "q_bound": self.q_bound,
             "t_peak": self._t_scale(self.theta)[1],

@@ -16,8 +16,9 @@ comes from the model file (what the drive measured), none from a preset. Our cho
   others after the paper's initialisation period (eq. 18).
 - ARC (Pérez-Arancibia et al.): the internal model from the rotation period and the detected lines
   (or the operator's frequencies), ``K_o`` from the fitted ``R``, ``Q`` by inverse QR-RLS; the
-  margins of the loop are checked on the fitted model and on its uncertainty corners before it
-  engages, and a design below the floor is refused with the margins.
+  margins of the loop on the fitted model and on its uncertainty corners (:mod:`.margins`) are
+  checked before it engages (a design below the floor is refused with the margins) and kept above
+  the floor while ``Q`` adapts.
 """
 
 from __future__ import annotations
@@ -29,11 +30,9 @@ import numpy as np
 from hil.core import Channel, DriveInfo, ParameterError
 from hil.model.drive_model import DriveModelFile
 
-from .repetitive import loop_margins, margin_grid
+from .margins import uncertainty_corners
 from .spectrum import Baseline, line_scale, periods_from_hz, periods_from_lines, rro_harmonics
 
-#: paper's margin floor (Pérez-Arancibia et al.): minimum gain margin [dB] and phase margin [deg]
-MARGIN_FLOOR = (1.48, 29.5)
 #: V^d at this fraction of the commissioned floor's power (MFX-LMS)
 DESIRED = 0.95
 #: relative model error above which an MFX-LMS harmonic adapts at a reduced step (0.3 took shahsavari2014's
@@ -120,55 +119,8 @@ def design_arc(model: DriveModelFile, info: DriveInfo, lookahead: int,
         periods = periods_from_lines(model.lines, info.sectors, info.fs_hz)
     else:
         periods = [info.sectors] + [p for p in periods_from_hz(periods_hz, info.fs_hz) if p != info.sectors]
-    return {"plant": model, "periods": periods, "adapt": "qrrls", "n_q": 64}
-
-
-class _Corner:
-    """The model with ``R`` and ``S`` moved to one corner of their uncertainty (for margins)."""
-
-    def __init__(self, model: DriveModelFile, sign_mag: float, sign_phase: float):
-        self.model, self.sm, self.sp = model, sign_mag, sign_phase
-
-    def _perturb(self, values: np.ndarray, freq_hz: np.ndarray, measured) -> np.ndarray:
-        f = np.atleast_1d(freq_hz)
-        beta = np.interp(f, measured.freq_hz, np.maximum(measured.beta_hi, measured.beta_lo))
-        phi = np.interp(f, measured.freq_hz, measured.phi)
-        return values * (1 + self.sm * beta) * np.exp(1j * self.sp * phi)
-
-    def process_sensitivity(self, freq_hz: Any) -> np.ndarray:
-        return self._perturb(self.model.process_sensitivity(freq_hz), freq_hz, self.model.r_measured)
-
-    def sensitivity(self, freq_hz: Any) -> np.ndarray:
-        return self._perturb(self.model.sensitivity(freq_hz), freq_hz, self.model.s_measured)
-
-    def plant_response(self, freq_hz: Any) -> np.ndarray:
-        return self.process_sensitivity(freq_hz) / self.sensitivity(freq_hz)
-
-    def controller_response(self, freq_hz: Any) -> np.ndarray:
-        return (1 - self.sensitivity(freq_hz)) / self.process_sensitivity(freq_hz)
-
-
-def arc_margins(design, model: DriveModelFile, q_response: np.ndarray | None = None) -> dict[str, float]:
-    """Gain [dB] and phase [deg] margins at the plant input on the fitted model and its uncertainty corners.
-
-    ``q_response``: ``Q`` on :func:`~.repetitive.margin_grid` of the design (None: ``Q = 0``).
-    Returns the nominal margins and the worst over the corners (magnitudes of the gain margins).
-    """
-    grid = margin_grid(design)
-    nominal = loop_margins(design, model, grid, q_response)
-    corners = [loop_margins(design, _Corner(model, a, b), grid, q_response) for a in (-1, 1) for b in (-1, 1)]
-    return {"gain_margin_db": abs(nominal.gain_db), "phase_margin_deg": abs(nominal.phase_deg),
-            "worst_gain_margin_db": min(abs(m.gain_db) for m in [nominal, *corners]),
-            "worst_phase_margin_deg": min(abs(m.phase_deg) for m in [nominal, *corners])}
-
-
-def check_margins(margins: dict[str, float], floor: tuple[float, float] = MARGIN_FLOOR) -> None:
-    """Refuse a design whose worst-case margins are below ``floor``, with the margins in the message."""
-    gm, pm = margins["worst_gain_margin_db"], margins["worst_phase_margin_deg"]
-    if gm <= floor[0] or pm <= floor[1]:
-        raise ParameterError("margins", {k: round(v, 2) for k, v in margins.items()},
-                             f"gain margin > {floor[0]} dB and phase margin > {floor[1]} deg on the fitted model "
-                             "and its uncertainty (the design is refused)")
+    return {"plant": model, "periods": periods, "adapt": "qrrls", "n_q": 64,
+            "margin_models": uncertainty_corners(model)}
 
 
 DESIGNS = {"ilc": design_ilc, "mfxlms": design_mfxlms, "arc": design_arc}

@@ -19,7 +19,7 @@ NEEDS_MODEL = ("mfxlms", "arc")
 #: short names operators use, mapped to constructor arguments
 ALIASES = {"gamma": "step_size", "m": "revolutions"}
 #: design options that are not constructor arguments
-DESIGN_OPTIONS = {"arc": ("periods_hz", "margin_floor")}
+DESIGN_OPTIONS = {"arc": ("periods_hz",)}
 
 
 def methods() -> tuple[str, ...]:
@@ -37,10 +37,10 @@ def build(method: str, info: DriveInfo, lookahead: int, params: dict[str, Any],
           model: DriveModelFile | None = None) -> Compensator:
     """A compensator for ``method``, designed from ``model`` (:mod:`.design`) with ``params`` overriding.
 
-    Unknown methods or parameters, a missing model, or a design below its margin floor raise
-    :class:`ParameterError`.
+    Unknown methods or parameters, a missing model, or a design the compensator refuses (e.g. ARC's
+    below its margin floor) raise :class:`ParameterError`.
     """
-    from .design import DESIGNS, MARGIN_FLOOR, arc_margins, check_margins
+    from .design import DESIGNS
 
     cls = compensator_class(method)
     allowed = [p for p in inspect.signature(cls).parameters if p not in ("info", "lookahead")]
@@ -58,7 +58,6 @@ def build(method: str, info: DriveInfo, lookahead: int, params: dict[str, Any],
     if model is None and method in NEEDS_MODEL:
         raise ParameterError("model", None, f"a commissioned drive model for {method}: run `commission` first, "
                              "or give one (hil run --model FILE)")
-    floor = design_opts.pop("margin_floor", MARGIN_FLOOR)
     try:
         defaults = {} if model is None else DESIGNS[method](model, info, lookahead, **design_opts)
         comp = cls(info, lookahead, **{**defaults, **kwargs})
@@ -66,7 +65,4 @@ def build(method: str, info: DriveInfo, lookahead: int, params: dict[str, Any],
         raise ParameterError(given.get(exc.field, exc.field), exc.value, exc.allowed) from exc
     except TypeError as exc:
         raise ParameterError("params", params, f"valid arguments of {method} ({exc})") from exc
-    if method == "arc" and model is not None:
-        comp.margins = arc_margins(comp.design, model)
-        check_margins(comp.margins, tuple(floor))
     return comp

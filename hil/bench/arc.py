@@ -41,9 +41,9 @@ from firmware_sim.model import DriveModel
 from firmware_sim.preset import Preset, load_preset
 from hil.algorithms.arc import ArcCompensator, wiener_q
 from hil.algorithms.base import ZeroInjection
-from hil.algorithms.design import MARGIN_FLOOR
+from hil.algorithms.margins import MARGIN_FLOOR, loop_margins, margin_grid
 from hil.algorithms.registry import build
-from hil.algorithms.repetitive import loop_margins, margin_grid, minimum_variance_floor, plant_from_model
+from hil.algorithms.repetitive import minimum_variance_floor, plant_from_model
 from hil.algorithms.stats import pes_stats
 from hil.core import ParameterError
 from hil.runtime.loop import LinkFault
@@ -224,7 +224,9 @@ def bench_arc(preset: str = "perez2008", seconds: float = 10.0, lookahead: int =
         result[leg] = {"periods": [int(x) for x in comp.design.periods], "adapt": comp.adapt, "n_q": comp.n_q,
                        "final_pes_3sigma_pct": final,
                        "improvement_pct": round(100 * (1 - final / result["baseline_pes_3sigma_pct"]), 2),
-                       "margins_model": {k: round(float(v), 3) for k, v in comp.margins.items()},
+                       "margins_model": {k: round(float(v), 3) for k, v in comp.guard.design_margins.items()},
+                       "margins_model_with_q": {k: round(float(v), 3) for k, v in comp.guard.margins.items()},
+                       "margin_limited_checks": comp.guard.limited,
                        "margins_true": _margins(comp.design, true_model),
                        "margins_true_with_q": _margins(comp.design, true_model, comp)}
         m = result[leg]["margins_true_with_q"]

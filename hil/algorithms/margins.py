@@ -1,0 +1,286 @@
+"""Stability margins of the drive's loop with the repetitive plug-in, and a guard that keeps them.
+
+The plug-in of :mod:`.arc` closes ``v = -K/(1 - K G_hat)`` (``K = K_o + Q D``) around the drive's own
+loop; the loop broken at the plant input is ``G (C + z^-L v)``. Pérez-Arancibia et al. check the gain
+and phase margins of their fixed designs against a floor (MGM 1.48 dB, MPM 29.5 deg). Ours:
+
+- :class:`LoopFamily`: that loop on a dense grid for several models at once (the fitted one and the
+  corners of its measured uncertainty, :func:`uncertainty_corners`), everything but ``Q`` computed once,
+  so the margins of a new ``Q`` cost a few vector operations per model;
+- :class:`MarginGuard`: the adapted ``Q`` is applied only where the worst margins over the family stay
+  above the floor; otherwise the largest step towards it that does (bisection) is applied.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Generator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from hil.core import ParameterError
+
+#: paper's margin floor (Pérez-Arancibia et al.): minimum gain margin [dB] and phase margin [deg]
+MARGIN_FLOOR = (1.48, 29.5)
+#: halvings of the step towards a candidate ``Q`` that fails the floor (step resolution 1/8)
+BISECTIONS = 3
+#: grid points of ``Q`` per unit of an admission (about 1 ms each, as one model's margins)
+SLICE = 10000
+
+
+@dataclass(frozen=True)
+class Margins:
+    """Minimum gain margin [dB] (closest to 0 dB, negative for a gain-reduction margin) and phase margin."""
+
+    gain_db: float
+    phase_deg: float
+    stability: float  # min |1 + L|
+    gain_crossover_hz: float
+    phase_crossover_hz: float
+
+
+def margin_grid(design, points: int = 20000, per_notch: int = 40) -> np.ndarray:
+    """Frequencies [Hz] for margins: log-spaced, refined geometrically around every notch."""
+    fs = design.plant.fs_hz
+    base = np.geomspace(0.5, fs / 2 * 0.9999, points)
+    offsets = np.geomspace(1e-7, 0.45, per_notch)
+    parts = [base]
+    for s, notch in zip(design.stages, design.notch_hz(), strict=True):
+        step = fs / s.delay
+        parts.append((notch[:, None] + step * np.concatenate([-offsets, offsets])[None, :]).ravel())
+    f = np.unique(np.concatenate(parts))
+    return f[(f > 0) & (f < fs / 2)]
+
+
+def frequency_margins(loop: np.ndarray, freq_hz: np.ndarray) -> Margins:
+    """Margins of a loop gain sampled on a dense increasing grid (linear interpolation between points).
+
+    Gain margin: ``-20 log10 |L|`` where the phase crosses -180 deg, the one closest to 0 dB
+    (negative: the loop tolerates that much gain reduction); phase margin: ``180 + angle L``
+    (wrapped to +-180) where ``|L|`` crosses 1, the smallest in magnitude; ``min |1 + L|``.
+    (What ``control.stability_margins`` gives on an FRD, without its interpolation cost.)
+    """
+    f = np.asarray(freq_hz, dtype=float)
+    loop = np.asarray(loop, dtype=complex)
+    im, re = loop.imag, loop.real
+    i = np.flatnonzero((np.sign(im[:-1]) != np.sign(im[1:])) & (re[:-1] + re[1:] < 0))
+    s = im[i] / (im[i] - im[i + 1])
+    gains = -20 * np.log10(np.abs(re[i] + s * (re[i + 1] - re[i])))
+    mag = np.abs(loop) - 1.0
+    j = np.flatnonzero(np.sign(mag[:-1]) != np.sign(mag[1:]))
+    t = mag[j] / (mag[j] - mag[j + 1])
+    step = np.angle(loop[j + 1] / loop[j])
+    phases = (np.degrees(np.angle(loop[j]) + t * step) + 360.0) % 360.0 - 180.0
+    k, m = (np.argmin(np.abs(gains)) if gains.size else None), (np.argmin(np.abs(phases)) if phases.size else None)
+    return Margins(float(gains[k]) if k is not None else float("inf"),
+                   float(phases[m]) if m is not None else float("inf"), float(np.min(np.abs(1 + loop))),
+                   float(f[j[m]] + t[m] * (f[j[m] + 1] - f[j[m]])) if m is not None else float("nan"),
+                   float(f[i[k]] + s[k] * (f[i[k] + 1] - f[i[k]])) if k is not None else float("nan"))
+
+
+class LoopFamily:
+    """The drive's loop with the plug-in on a frequency grid, for each of ``models`` (``Q`` varies).
+
+    ``at="plant"``: the loop broken at the plant input, ``G (C + z^-L v)``;
+    ``at="injection"``: broken at the injection, ``R z^-L v`` (``1 + L = 1/zeta``).
+    ``v = -K/(1 - K G_hat)`` with ``K = K_o + Q D``; ``G``, ``C`` (or ``R``) from each model
+    (``plant_response``, ``controller_response``, ``process_sensitivity`` of a frequency in Hz);
+    ``q_taps``: the length of the ``Q`` whose responses it gives.
+    """
+
+    def __init__(self, design, models: Sequence[Any], freq_hz: np.ndarray | None = None, at: str = "plant",
+                 q_taps: int = 0):
+        if at not in ("plant", "injection"):
+            raise ParameterError("at", at, "'plant' or 'injection'")
+        if not models:
+            raise ParameterError("models", "none", "at least one drive model")
+        self.freq_hz = f = margin_grid(design) if freq_hz is None else np.asarray(freq_hz, dtype=float)
+        th = design.plant.theta(f)
+        self._basis = np.exp(-1j * np.outer(th, np.arange(int(q_taps))))  # Q's e^-jwi, i < q_taps
+        self._k_o, self._d = design.k_o(th), design.d(th)
+        self._rd = design.r_o(th) * self._d
+        self._g_hat = design.plant.response(f)
+        delay = np.exp(-1j * th * design.plant.lookahead)
+        self._paths = []  # (the drive's own loop, the factor of v) per model
+        for model in models:
+            if at == "plant":
+                g = model.plant_response(f)
+                self._paths.append((g * model.controller_response(f), g * delay))
+            else:
+                self._paths.append((np.zeros_like(f, dtype=complex), model.process_sensitivity(f) * delay))
+
+    @property
+    def size(self) -> int:
+        """The number of models."""
+        return len(self._paths)
+
+    def q_response(self, theta: np.ndarray, rows: slice = slice(None)) -> np.ndarray:
+        """``Q(e^jw) = sum_i theta_i e^-jwi`` on the grid (or on ``rows`` of it)."""
+        theta = np.asarray(theta, dtype=float)
+        if theta.size != self._basis.shape[1]:
+            raise ParameterError("theta", f"{theta.size} taps", f"{self._basis.shape[1]} (q_taps)")
+        return self._basis[rows] @ theta
+
+    def plug_in(self, q_response: np.ndarray | None = None) -> np.ndarray:
+        """``v = -K/(1 - K G_hat)`` on the grid, ``K = K_o + Q D``."""
+        k, den = self._k_o, self._rd
+        if q_response is not None:
+            qd = np.asarray(q_response) * self._d
+            k, den = k + qd, den - qd * self._g_hat
+        return -k / den
+
+    def model_margins(self, index: int, v: np.ndarray | None) -> Margins:
+        """Margins of model ``index`` with the plug-in ``v`` (None: the drive's own loop)."""
+        own, factor = self._paths[index]
+        return frequency_margins(own if v is None else own + factor * v, self.freq_hz)
+
+    def margins(self, q_response: np.ndarray | None = None, plug_in: bool = True) -> list[Margins]:
+        """Margins per model (``plug_in=False``: the drive's own loop, ``v = 0``)."""
+        v = self.plug_in(q_response) if plug_in else None
+        return [self.model_margins(i, v) for i in range(self.size)]
+
+
+def meets(m: Margins, floor: tuple[float, float]) -> bool:
+    return abs(m.gain_db) > floor[0] and abs(m.phase_deg) > floor[1]
+
+
+def summary(margins: Sequence[Margins]) -> dict[str, float]:
+    """The first (nominal) model's margins and the worst over all (magnitudes of the gain margins)."""
+    return {"gain_margin_db": abs(margins[0].gain_db), "phase_margin_deg": abs(margins[0].phase_deg),
+            "worst_gain_margin_db": min(abs(m.gain_db) for m in margins),
+            "worst_phase_margin_deg": min(abs(m.phase_deg) for m in margins)}
+
+
+def loop_margins(design, model, freq_hz: np.ndarray | None = None, q_response: np.ndarray | None = None,
+                 at: str = "plant") -> Margins:
+    """MGM/MPM of the drive's loop with the repetitive controller on one model (:class:`LoopFamily`)."""
+    return LoopFamily(design, [model], freq_hz, at).margins(q_response)[0]
+
+
+class _Corner:
+    """The model with ``R`` and ``S`` moved to one corner of their measured uncertainty."""
+
+    def __init__(self, model, sign_mag: float, sign_phase: float):
+        self.model, self.sm, self.sp = model, sign_mag, sign_phase
+
+    def _perturb(self, values: np.ndarray, freq_hz: np.ndarray, measured) -> np.ndarray:
+        f = np.atleast_1d(freq_hz)
+        beta = np.interp(f, measured.freq_hz, np.maximum(measured.beta_hi, measured.beta_lo))
+        phi = np.interp(f, measured.freq_hz, measured.phi)
+        return values * (1 + self.sm * beta) * np.exp(1j * self.sp * phi)
+
+    def process_sensitivity(self, freq_hz: Any) -> np.ndarray:
+        return self._perturb(self.model.process_sensitivity(freq_hz), freq_hz, self.model.r_measured)
+
+    def sensitivity(self, freq_hz: Any) -> np.ndarray:
+        return self._perturb(self.model.sensitivity(freq_hz), freq_hz, self.model.s_measured)
+
+    def plant_response(self, freq_hz: Any) -> np.ndarray:
+        return self.process_sensitivity(freq_hz) / self.sensitivity(freq_hz)
+
+    def controller_response(self, freq_hz: Any) -> np.ndarray:
+        return (1 - self.sensitivity(freq_hz)) / self.process_sensitivity(freq_hz)
+
+
+def uncertainty_corners(model) -> list[Any]:
+    """A commissioned model (``DriveModelFile``) and its four corners: ``R``, ``S`` at ±gain, ±phase error."""
+    return [model, *(_Corner(model, a, b) for a in (-1, 1) for b in (-1, 1))]
+
+
+class MarginGuard:
+    """Admits an adapted ``Q`` only where the worst margins over a :class:`LoopFamily` meet ``floor`` (ours).
+
+    ``Q = 0`` (the repetitive design alone) must meet it: otherwise :class:`ParameterError`, with the
+    design's margins and the drive's own (without the plug-in) in the message. An admission moves from
+    the applied ``theta`` towards a candidate: the whole way if the floor holds there, else the largest
+    step ``2^-BISECTIONS`` apart that holds (none: ``theta`` stays). It runs one margin evaluation per
+    :meth:`step` (:meth:`start` begins one), so a caller can spread its cost over its samples;
+    :meth:`admit` runs one to the end. ``design_margins``: those of ``Q = 0``; ``margins``: the
+    applied ``Q``'s (:func:`summary`); ``limited``: admissions cut short.
+    """
+
+    def __init__(self, family: LoopFamily, floor: tuple[float, float] = MARGIN_FLOOR):
+        floor = tuple(float(x) for x in floor)
+        if len(floor) != 2 or not all(np.isfinite(x) and x >= 0 for x in floor):
+            raise ParameterError("margin_floor", floor, "[gain margin dB >= 0, phase margin deg >= 0]")
+        self.family, self.floor = family, floor
+        at_zero = family.margins()
+        self.margins = self.design_margins = summary(at_zero)
+        if not all(meets(m, floor) for m in at_zero):
+            own = summary(family.margins(plug_in=False))
+            why = (" The drive's own loop is below the floor already: no plug-in can meet it "
+                   "(margin_floor sets another)" if not (own["worst_gain_margin_db"] > floor[0]
+                                                         and own["worst_phase_margin_deg"] > floor[1]) else "")
+            raise ParameterError("margins", {**{k: round(v, 2) for k, v in self.margins.items()},
+                                             **{f"drive_own_{k}": round(v, 2) for k, v in own.items()}},
+                                 f"gain margin > {floor[0]} dB and phase margin > {floor[1]} deg on the fitted "
+                                 f"model and its uncertainty (the design is refused).{why}")
+        self.limited = 0
+        self._theta: np.ndarray | None = None  # the applied theta and its Q on the grid
+        self._q_applied: np.ndarray | None = None
+        self._pending: Generator[None, None, np.ndarray] | None = None
+
+    @property
+    def busy(self) -> bool:
+        return self._pending is not None
+
+    def start(self, theta: np.ndarray, candidate: np.ndarray) -> None:
+        """Begin moving from the applied ``theta`` towards ``candidate`` (a pending admission is dropped)."""
+        self._pending = self._admission(np.asarray(theta, dtype=float), np.asarray(candidate, dtype=float))
+
+    def step(self) -> np.ndarray | None:
+        """One unit of the pending admission (``Q`` on a slice of the grid, or one model's margins).
+
+        Returns the ``theta`` to apply once the admission ends, else None.
+        """
+        if self._pending is None:
+            return None
+        try:
+            next(self._pending)
+        except StopIteration as done:
+            self._pending = None
+            return done.value
+        return None
+
+    def admit(self, theta: np.ndarray, candidate: np.ndarray) -> np.ndarray:
+        """The whole admission at once: the ``theta`` to apply."""
+        self.start(theta, candidate)
+        while (out := self.step()) is None:
+            pass
+        return out
+
+    def _q(self, theta: np.ndarray):
+        size = self.family.freq_hz.size
+        parts = []
+        for first in range(0, size, SLICE):
+            parts.append(self.family.q_response(theta, slice(first, first + SLICE)))
+            yield
+        return np.concatenate(parts)
+
+    def _admission(self, theta: np.ndarray, candidate: np.ndarray):
+        if self._theta is not None and np.array_equal(self._theta, theta):
+            q_from = self._q_applied
+        else:
+            q_from = yield from self._q(theta)
+        q_to = yield from self._q(candidate)
+        lo, hi, step = 0.0, 1.0, 1.0
+        for _ in range(BISECTIONS + 1):
+            v = self.family.plug_in(q_from + step * (q_to - q_from))
+            got = []
+            for i in range(self.family.size):
+                got.append(self.family.model_margins(i, v))
+                yield
+                if not meets(got[-1], self.floor):
+                    break
+            if len(got) == self.family.size and meets(got[-1], self.floor):
+                lo, self.margins = step, summary(got)
+            else:
+                hi = step
+            if lo == hi:
+                break
+            step = (lo + hi) / 2
+        self.limited += lo < 1
+        self._theta = theta + lo * (candidate - theta)
+        self._q_applied = q_from + lo * (q_to - q_from)
+        return self._theta
