@@ -12,9 +12,11 @@ import scipy.signal
 from firmware_sim.drive import drive_info
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
+from hil.algorithms import registry
 from hil.algorithms.arc import ArcCompensator, ShapedQuantiser, noise_shaping_filter, wiener_q
 from hil.algorithms.margins import loop_margins, margin_grid
 from hil.algorithms.repetitive import Plant, output_sensitivity, plant_from_model
+from hil.bench.truth import truth_model
 from hil.core import Channel, ParameterError
 from hil.model.response import FrequencyResponse
 from tests.test_repetitive import expanded_k_o
@@ -478,7 +480,20 @@ def test_margin_guard_keeps_the_floor_while_q_adapts(model, info, short):
 
 def test_margin_guard_refuses_a_design_below_the_floor_naming_the_drives_own_margins(model, info, short):
     with pytest.raises(ParameterError, match="drive's own loop is below the floor") as err:
-        ArcCompensator(info, 5, short, periods=PERIODS, margin_models=[model], margin_floor=(1.48, 40.0))
+        ArcCompensator(info, 5, short, periods=PERIODS, margin_models=[model], margin_floor=(1.48, 40.0),
+                       learning_gain=[0.02, 0.05, 0.05])  # the auto gains, not lowered when given
     # the drive alone: 33.9 deg (test_repetitive.test_margins); the design with Q = 0: 31.07 deg (README)
     assert "'drive_own_phase_margin_deg': 33.9" in str(err.value)
     assert "'phase_margin_deg': 31.07" in str(err.value)
+
+
+def test_auto_learning_gains_back_off_until_the_margins_meet_the_floor():
+    """untuned-c at its default look-ahead: the auto gains leave 28.46 deg, a quarter of them 29.57 deg."""
+    truth = truth_model("untuned-c")
+    info = truth.info
+    comp = registry.build("arc", info, info.sectors, {}, truth)
+    assert comp.learning_gain_scale == 0.25
+    own = DriveModel.from_preset(load_preset("untuned-c"))  # the emulator's exact loop: an independent check
+    assert abs(loop_margins(comp.design, own).phase_deg) == pytest.approx(29.57, abs=0.02)
+    with pytest.raises(ParameterError, match="phase_margin_deg': 28.46"):  # the operator's own gains: refused
+        registry.build("arc", info, info.sectors, {"learning_gain": [0.02, 0.05, 0.05]}, truth)

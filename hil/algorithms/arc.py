@@ -86,6 +86,8 @@ from .repetitive import (
 ADAPT = ("none", "lms", "qrrls")
 ROTATION_Q0 = (0.1, 0.8, 0.1)  # q0 of eq. (33) for the rotation period (default q)
 PENALTY_ROWS = 5  # data rows of the inverse QR-RLS per pseudo-row of the margin penalty
+#: scales of the auto learning gains tried in turn until the design's margins meet the floor (ours)
+GAIN_BACKOFF = (1.0, 0.5, 0.25, 0.125)
 
 
 def _plant_of(plant: Any, lookahead: int, fit_order: int) -> Plant:
@@ -199,7 +201,9 @@ class ArcCompensator(Compensator):
     periods : ``N_k`` [samples]; default ``(info.sectors,)``
     gammas, cancel_radius, weights : see :func:`design_repetitive`
     learning_gain : see :func:`design_repetitive`; default ``"auto"``: 0.02 for the rotation
-        period, 0.05 for the others (whose narrow ``q`` leaves a shorter learning weight)
+        period, 0.05 for the others (whose narrow ``q`` leaves a shorter learning weight); with
+        ``margin_models`` and ``gammas="auto"`` scaled by 1/2, 1/4, 1/8 in turn while the design's
+        margins are below ``margin_floor`` (``GAIN_BACKOFF``; the scale is in :meth:`internals`)
     q : see :func:`design_repetitive`; default ``"auto"``: for the rotation period ``info.sectors``
         (its RRO has every harmonic) eq. (33) with ``q0 = 0.1 z^-1 + 0.8 + 0.1 z`` (``ROTATION_Q0``:
         the paper's 0.2/0.6/0.2 leaves ``1 - q`` up to 0.41 near Nyquist, more than a small learning
@@ -265,18 +269,33 @@ class ArcCompensator(Compensator):
         periods = (info.sectors,) if periods is None else tuple(periods)
         if isinstance(q, str) and q == "auto":
             q = [q_filter(ROTATION_Q0) if n_k == info.sectors else "narrow" for n_k in periods]
-        if isinstance(learning_gain, str) and learning_gain == "auto":
-            learning_gain = [0.02 if n_k == info.sectors else 0.05 for n_k in periods]
-        self.design: RepetitiveDesign = design_repetitive(
-            plant, periods, gammas, q, cancel_radius, learning_gain, weights)
         self.adapt, self.n_q, self.backoff = adapt, int(n_q), float(saturation_backoff)
         if int(margin_check_revolutions) != margin_check_revolutions or margin_check_revolutions < 1:
             raise ParameterError("margin_check_revolutions", margin_check_revolutions, "integer >= 1")
         self._check_every = int(margin_check_revolutions)
         self._revolution_samples = 0
         self._since_check = 0
-        self.guard = None if margin_models is None else MarginGuard(
-            LoopFamily(self.design, margin_models, q_taps=self.n_q + 1), tuple(margin_floor))
+        auto = isinstance(learning_gain, str) and learning_gain == "auto"
+        if auto:
+            learning_gain = [0.02 if n_k == info.sectors else 0.05 for n_k in periods]
+        scales = GAIN_BACKOFF if auto and isinstance(gammas, str) and margin_models is not None else (1.0,)
+        family, self.guard = None, None
+        for scale in scales:  # the auto learning gains, lowered until the margins meet the floor
+            self.design: RepetitiveDesign = design_repetitive(
+                plant, periods, gammas, q, cancel_radius,
+                [g * scale for g in learning_gain] if auto else learning_gain, weights)
+            self.learning_gain_scale = scale
+            if margin_models is None:
+                break
+            family = (LoopFamily(self.design, margin_models, q_taps=self.n_q + 1) if family is None
+                      else family.for_design(self.design))
+            try:
+                self.guard = MarginGuard(family, tuple(margin_floor))
+                break
+            except ParameterError as exc:
+                if scale == scales[-1]:
+                    tried = f" (auto learning gains tried down to {scale} of their own)" if len(scales) > 1 else ""
+                    raise ParameterError(exc.field, exc.value, exc.allowed + tried) from exc
         if rows_per_update is not None and (int(rows_per_update) != rows_per_update or rows_per_update < 1):
             raise ParameterError("rows_per_update", rows_per_update, "None or an integer >= 1")
         self.rows_per_update = None if rows_per_update is None else int(rows_per_update)
@@ -522,7 +541,8 @@ class ArcCompensator(Compensator):
         return np.exp(-1j * th[:, None] * np.arange(self.n_q + 1)[None, :]) @ self.theta
 
     def internals(self) -> dict[str, Any]:
-        guard = {} if self.guard is None else {**self.guard.margins, "margin_limited": self.guard.limited}
+        guard = {} if self.guard is None else {**self.guard.margins, "margin_limited": self.guard.limited,
+                                               "learning_gain_scale": self.learning_gain_scale}
         return {
             **guard,  # the applied Q's, on the fitted model and its uncertainty corners
             "q_norm": float(np.linalg.norm(self.theta)),

@@ -13,6 +13,7 @@ and phase margins of their fixed designs against a floor (MGM 1.48 dB, MPM 29.5 
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Generator, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -98,9 +99,7 @@ class LoopFamily:
         self.freq_hz = f = margin_grid(design) if freq_hz is None else np.asarray(freq_hz, dtype=float)
         th = design.plant.theta(f)
         self._basis = np.exp(-1j * np.outer(th, np.arange(int(q_taps))))  # Q's e^-jwi, i < q_taps
-        self._k_o, self._d = design.k_o(th), design.d(th)
-        self._rd = design.r_o(th) * self._d
-        self._g_hat = design.plant.response(f)
+        self._set_design(design)
         delay = np.exp(-1j * th * design.plant.lookahead)
         self._paths = []  # (the drive's own loop, the factor of v) per model
         for model in models:
@@ -109,6 +108,18 @@ class LoopFamily:
                 self._paths.append((g * model.controller_response(f), g * delay))
             else:
                 self._paths.append((np.zeros_like(f, dtype=complex), model.process_sensitivity(f) * delay))
+
+    def _set_design(self, design) -> None:
+        th = design.plant.theta(self.freq_hz)
+        self._k_o, self._d = design.k_o(th), design.d(th)
+        self._rd = design.r_o(th) * self._d
+        self._g_hat = design.plant.response(self.freq_hz)
+
+    def for_design(self, design) -> LoopFamily:
+        """The same models and grid with another repetitive design of the same plant (the models' loops reused)."""
+        other = copy.copy(self)
+        other._set_design(design)
+        return other
 
     @property
     def size(self) -> int:
