@@ -13,7 +13,8 @@ from firmware_sim.drive import drive_info
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
 from hil.algorithms import registry
-from hil.algorithms.arc import ArcCompensator, ShapedQuantiser, noise_shaping_filter, wiener_q
+from hil.algorithms.arc import ArcCompensator, wiener_q
+from hil.algorithms.dsp import ShapedQuantiser, noise_shaping_filter
 from hil.algorithms.margins import loop_margins, margin_grid
 from hil.algorithms.repetitive import Plant, output_sensitivity, plant_from_model
 from hil.bench.truth import truth_model

@@ -134,7 +134,7 @@ def test_auxiliary_error_is_remark_1():
 
 
 def test_step_size_law_hysteresis():
-    # papers/README.md: mu = min(mu_ub, rho (V - V_d)) while adapting, 0 once V <= V_d,
+    # docs/mfxlms.md (ours): mu = min(mu_ub, rho (V - V_d)) while adapting, 0 once V <= V_d,
     # restart above V_ub = mu_ub / rho + V_d = 2e-3 + 1e-3
     mu_ub, rho, v_d = 0.02, 10.0, 1e-3
     v_h = [1e-2, 2e-3, 9e-4, 2.5e-3, 3.1e-3, 2e-3]

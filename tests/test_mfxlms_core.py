@@ -8,7 +8,8 @@ import pytest
 from firmware_sim.drive import drive_info
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
-from hil.algorithms.mfxlms import BlockFilter, MfxLmsCompensator, process_sensitivity_system
+from hil.algorithms.dsp import BlockStateSpace
+from hil.algorithms.mfxlms import MfxLmsCompensator, process_sensitivity_system
 from hil.core import ParameterError
 
 PRESET = load_preset("graham2006")
@@ -37,7 +38,7 @@ class Feed:
 
     def __init__(self, comps, rng, closed=False):
         self.comps, self.rng, self.k = comps, rng, 0
-        self.loop = BlockFilter(process_sensitivity_system(MODEL), 40) if closed else None
+        self.loop = BlockStateSpace.of(process_sensitivity_system(MODEL), 40) if closed else None
         self.dac: dict[int, float] = {}
 
     def prime(self, k):
@@ -53,7 +54,7 @@ class Feed:
             t = np.arange(self.k, self.k + n)
             pes = 0.02 * np.sin(2 * np.pi * 3 * t / N) + noise * self.rng.standard_normal(n)
             if self.loop:
-                pes -= self.loop.run(np.array([self.dac.pop(j, 0.0) for j in t]))
+                pes -= self.loop.step(np.array([self.dac.pop(j, 0.0) for j in t]))
             out = [c.process(self.k, pes) for c in self.comps]
             assert out[0].first_sample == out[1].first_sample
             assert np.allclose(out[0].values, out[1].values, rtol=RTOL, atol=ATOL)

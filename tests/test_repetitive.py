@@ -10,11 +10,11 @@ import scipy.signal
 
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
+from hil.algorithms.dsp import BlockStateSpace
 from hil.algorithms.margins import frequency_margins, loop_margins
 from hil.algorithms.repetitive import (
     Plant,
     RepetitiveFilter,
-    SosFilter,
     design_repetitive,
     hann_q0,
     learning_weight,
@@ -26,6 +26,7 @@ from hil.algorithms.repetitive import (
     residual_attenuation,
 )
 from hil.core import ParameterError
+from hil.model.rational import sos_state_space
 
 FS = 9360.0
 PERIODS = {1: (78,), 2: (78, 134), 3: (78, 134, 23)}
@@ -385,10 +386,10 @@ def test_minimum_variance_floor_of_a_delay():
     assert minimum_variance_floor(outside, spectrum) > (1 - b ** 8) / (1 - b * b)  # an unstable zero costs
 
 
-def test_sos_filter_blocks_equal_sosfilt():
+def test_block_state_space_of_sections_equals_sosfilt():
     sos = scipy.signal.ellip(9, 0.5, 40, [0.1, 0.4], btype="band", output="sos")
     x = np.random.default_rng(3).standard_normal(2000)
-    filt = SosFilter(sos)
+    filt = BlockStateSpace(*sos_state_space(sos))  # rebuilt for each longer block
     sizes = np.random.default_rng(4).integers(1, 12, 400)
     edges = np.concatenate([[0], np.cumsum(sizes)])
     edges = edges[edges < x.size]

@@ -1,59 +1,18 @@
-"""Multiple-period adaptive-repetitive control (ARC) of Pérez-Arancibia, Tsao & Gibson (2008).
+"""Multiple-period adaptive-repetitive control (ARC) of Pérez-Arancibia, Tsao & Gibson (2008), on the DAC.
 
-Feedback form (eqs. 8-10, Fig. 3 and Fig. 6), with ``v_k`` applied on the DAC at ``k + L``::
+Feedback form (eqs. 8-10, Figs. 3 and 6), ``v_k`` applied at ``k + L``::
 
     w_hat = y - G_hat v                  disturbance estimate (estimator of Fig. 3)
     v     = -K(Q) w_hat,  K(Q) = K_o + Q D          eq. (25)
 
-``K_o`` and ``D`` run in their block structure (:mod:`.repetitive`). ``Q`` is an
-FIR filter of order ``N_Q``, ``Q = sum_i theta_i z^-i``. Our reading of eq. (28)
-(the paper describes the adaptive part in words only): with ``G_hat = G``,
-``y = R_o D w_hat - Q (G_hat D w_hat)``, a Wiener problem with
+``K_o`` and ``D`` run in their block structure (:mod:`.repetitive`); ``Q`` is an FIR filter of order
+``N_Q`` adapted (our reading of eq. 28) by normalised LMS or inverse QR-RLS on the regressor
+``G_hat D w_hat`` with desired signal ``R_o D w_hat``. Guards (ours): a coefficient ball, the
+robustness bound (31), clipping with the clipped value fed to the estimator, DAC-saturation
+back-off, and the margin floor kept while ``Q`` adapts (:mod:`.margins`). The injection leaves on
+the wire's DAC grid through a noise-shaping quantiser (:class:`ShapedQuantiser`).
 
-- desired signal ``R_o D w_hat = w_hat + G_hat v_o`` (``v_o = -K_o w_hat``, the
-  output the loop would have with ``Q = 0``),
-- regressor ``phi_k = [psi_k .. psi_{k-N_Q}]``, ``psi = G_hat D w_hat``,
-- error ``e = desired - theta . phi``,
-
-minimised by normalised LMS (``Nlms``: a plain LMS step would depend on the
-regressor's units) or by inverse QR-RLS (:mod:`.adaptive_filters`), one update per
-processed block (block LMS; the RLS runs its rows in turn, or only the last
-``rows_per_update`` of them). With ``G_hat = G`` and ``theta`` fixed this error *is*
-the PES. Note that the map PES -> ``v`` alone (no plant) has the poles of
-``1/((R_o - G_hat Q) D)``: it can be unstable for a large ``Q``; the loop with the
-drive is not (``1 - G K(Q)``, eq. 29).
-
-The adaptive filter: on perez2008 the Wiener ``Q`` of (28) (:func:`wiener_q`) lowers the
-variance at low frequencies and raises ``|zeta|`` around the crossover (the waterbed), which
-costs phase margin (25 deg at ``L = 5`` against 31 deg with ``Q = 0``); the inverse QR-RLS
-can carry a penalty on ``|G_hat D Q|`` in that band (``margin_weight``, ours). With a
-look-ahead of 10 samples the predictable part of the noise is almost gone: ``Q`` can give
-little (the H2 floor, :func:`~.repetitive.minimum_variance_floor`, is 3.58 % of track
-against 3.83 % for the baseline; 3.34 % at ``L = 5``).
-
-The injection leaves on the wire's DAC grid through a noise-shaping quantiser
-(:class:`ShapedQuantiser`, ours), and the estimator subtracts ``G_hat`` of the values sent.
-
-Guards (ours; the paper's l2 argument, its eq. (31), and the saturation-induced instability
-of its ref. [16]):
-
-- coefficient ball: after every update ``theta`` is scaled back to
-  ``||theta||_2 <= q_bound``; a bounded FIR ``Q`` is l2-stable, so with
-  ``G_hat = G`` the loop stays stable for any ``theta`` in the ball;
-- robustness (31) for a relative model error ``|G - G_hat| <= model_error |G_hat|``:
-  ``model_error |G_hat K(Q)| < 1``, i.e. ``|1 - zeta_K(Q)| = |G_hat (K_o + Q D)| <= 1/model_error``,
-  checked after every update on ``M/2 + 1`` frequencies ``2 pi k/M`` (``M >= 8 (N_Q + 1)``, at
-  least 2048; ``Q`` by one real FFT); ``theta`` is scaled down to the largest factor that meets it;
-- the injection is clipped to the drive's limit and the *clipped* value drives
-  the estimator (so ``w_hat`` stays the true disturbance when the model is
-  exact); clipped samples are counted, and DAC-saturation events the runtime
-  reports through :meth:`ArcCompensator.report_saturation` are counted and shrink
-  ``theta`` by ``saturation_backoff``;
-- margins (given ``margin_models``, the fitted model and its uncertainty corners): the design is
-  refused unless its gain and phase margins on every model exceed ``margin_floor`` (the paper's
-  check of its fixed designs), and while ``Q`` adapts the adaptive filter's estimate is applied
-  only every ``margin_check_revolutions``, and only as far as the margins stay above the floor
-  (:class:`~.margins.MarginGuard`); the unguarded Wiener ``Q`` of perez2008 leaves 25 deg.
+The derivations, the choices and their measured reasons: ``docs/arc.md``.
 """
 
 from __future__ import annotations
@@ -62,13 +21,13 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from hil.core import Channel, DriveInfo, ParameterError
 from hil.model.response import FrequencyResponse
 
 from .adaptive_filters import InverseQrRls, Nlms
 from .base import Compensator, Injection
+from .dsp import Ring, ShapedQuantiser, noise_shaping_filter
 from .margins import MARGIN_FLOOR, LoopFamily, MarginGuard
 from .repetitive import (
     InternalModel,
@@ -76,7 +35,6 @@ from .repetitive import (
     PlantFilter,
     RepetitiveDesign,
     RepetitiveFilter,
-    Ring,
     design_repetitive,
     plant_from_frequency_response,
     plant_from_model,
@@ -125,66 +83,6 @@ def wiener_q(design: RepetitiveDesign, spectrum, n_q: int, points: int = 1 << 15
     weighted = basis * phi[:, None]
     theta = np.linalg.solve(np.real(basis.conj().T @ weighted), np.real(weighted.conj().T @ desired))
     return theta, float(np.mean(np.abs(desired - basis @ theta) ** 2 * phi))
-
-
-def noise_shaping_filter(plant: Plant, order: int, points: int = 1 << 14) -> np.ndarray:
-    """Monic FIR ``F = 1 + sum_i c_i z^-i`` of ``order`` minimising ``int |G_hat|^2 |F|^2`` (ours).
-
-    The prediction-error filter of a process with spectrum ``|G_hat|^2`` (Levinson on its
-    autocorrelation): the rounding noise ``F e`` of :class:`ShapedQuantiser` then reaches the PES
-    through ``G_hat`` with the least variance an FIR of that order allows.
-    """
-    if int(order) != order or order < 0:
-        raise ParameterError("order", order, "integer >= 0")
-    f = (np.arange(points) + 0.5) * plant.fs_hz / (2 * points)
-    weight = np.abs(plant.response(f)) ** 2
-    th = 2 * np.pi * f / plant.fs_hz
-    r = np.array([np.mean(weight * np.cos(k * th)) for k in range(int(order) + 1)])
-    if order == 0:
-        return np.ones(1)
-    return np.concatenate([[1.0], scipy.linalg.solve_toeplitz(r[:-1], -r[1:])])
-
-
-class ShapedQuantiser:
-    """Rounding to multiples of ``lsb`` with dithered error feedback (ours; a noise-shaping quantiser).
-
-    ``u_k = v_k + sum_i c_i e_{k-i}``, ``y_k = lsb round(u_k / lsb + d_k)``, ``e_k = y_k - u_k``,
-    so ``y = v + F e`` with ``F = 1 + sum_i c_i z^-i`` (:func:`noise_shaping_filter`): the
-    rounding noise goes where the drive's ``R`` is small. ``d_k`` is uniform dither of ±1/2 step
-    (seeded; none when ``F = 1``): without it an input far below one step gives idle tones near
-    ``(|v|/lsb) fs``, i.e. at low frequency. The perez2008 injections (tens of uA) are far below
-    the wire's DAC step (244 uA): plain rounding loses them (white rounding noise would add 2.8 %
-    of track 3-sigma through ``R``); orders 1, 2, 3 add 0.97, 0.41, 0.33 % (``(1 - z^-1)^2``:
-    0.49 %). ``|y| <= limit`` (on the grid).
-    """
-
-    def __init__(self, lsb: float, shaping: np.ndarray, limit: float, seed: int = 0):
-        if not (np.isfinite(lsb) and lsb > 0):
-            raise ParameterError("dac_lsb", lsb, "> 0 (finite)")
-        self.lsb, self.seed = float(lsb), int(seed)
-        self.top = np.floor(limit / lsb) * lsb
-        self.c = [float(x) for x in np.asarray(shaping, dtype=float)[1:]]
-        self.reset()
-
-    def reset(self) -> None:
-        self.past = [0.0] * len(self.c)  # e_{k-1}, ..., e_{k-n}
-        self.rng = np.random.default_rng(self.seed)
-
-    def step(self, v: np.ndarray) -> np.ndarray:
-        lsb, top, c, past = self.lsb, self.top, self.c, self.past
-        if not c:
-            return np.clip(lsb * np.round(v / lsb), -top, top)
-        bound = 2 * lsb
-        out = []
-        for x, d in zip(v.tolist(), (self.rng.random(len(v)) - 0.5).tolist(), strict=True):
-            u = x
-            for ci, ei in zip(c, past, strict=True):
-                u += ci * ei
-            y = min(top, max(-top, lsb * round(u / lsb + d)))
-            past.insert(0, min(bound, max(-bound, y - u)))  # bounded even when clipped
-            past.pop()
-            out.append(y)
-        return np.array(out)
 
 
 class ArcCompensator(Compensator):

@@ -1,108 +1,15 @@
 """MFX-LMS adaptive repetitive control (Shahsavari, Keikha, Zhang, Horowitz, DSCC 2014), on Channel.DAC.
 
-The plug-in controller injects ``u_A = theta^T phi_k`` (5) at the plant input,
-``phi_k`` the sin/cos of the selected rotation harmonics scaled by
-``alpha_i = 1/m_i`` (1)-(4), Remark 2 (``m_i`` from the model given at
-construction, then fixed, so ``theta`` keeps its meaning: the PES amplitude,
-in tracks, that each sin/cos cancels). The update (6) is
-``theta += mu psi_k ebar_k`` with the filtered regressor ``psi = R_bar[phi]``
-and the auxiliary error (10) ``ebar_k = e_k + R_bar[u_A]_k - theta^T psi_k``.
+The plug-in injects ``u_A = theta^T phi_k`` (5), ``phi_k`` the sin/cos of the selected rotation
+harmonics scaled by ``alpha_i = 1/m_i`` (Remark 2); the update (6) is ``theta += mu psi_k ebar_k``
+with the filtered regressor ``psi = R_bar[phi]`` (7)-(9) and the auxiliary error (10)
+``ebar_k = e_k + R_bar[u_A]_k - theta^T psi_k``, which absorbs the look-ahead ``L`` (Remark 1).
+Ours: the variable step size with its dead band (the paper's text of it is lost), per-harmonic step
+weights, block updates with ``theta`` ramped over each block, noise-shaped rounding to the wire's
+DAC step, and the divergence guards (:class:`_PhaseGuard`, :class:`GrowthGuard`). Staged
+activation (18); secondary-path identification (14)-(17), :class:`SecondaryPathIdentifier`.
 
-Sign. The paper's ``R_bar`` is the map from ``-u_A`` to the error; the drive
-has ``pes = S (rro + ...) - R u_dac``, so that map is the drive's own
-``R = G/(1 + C_F G)`` (7): ``psi = R_bar[phi]`` with no extra sign, and
-``u_A`` reaches the PES through ``-R``.
-
-Filtered regressor. ``psi`` is the steady-state form (8)-(9)
-``m_i alpha_i sin/cos(w_i k T + delta_i)``, tabulated over one revolution
-(``N x 2h``, indexed by sample mod N), so a block costs a slice and a few
-matrix-vector products. :func:`filter_columns` gives the exact filtering, equal
-after the transient. At the Nyquist harmonic ``k = N/2`` the sin column is 0.
-
-Look-ahead and the delayed update. Injections are emitted ``L`` samples ahead
-(``base.Compensator``), so the injection applied at sample ``k`` was computed
-with an older ``theta_used(k)``, while the update at ``k`` uses ``e_k``,
-``psi_k`` and the current ``theta_k``. The delay is absorbed by (10): its term
-``R_bar[u_A]_k`` is the response to what was actually applied (we keep every
-emitted block, its ``theta`` and its quantised values), so with ``R_bar = R``
-the auxiliary error is ``psi_k^T (theta* - theta_k) + xi_k`` whatever ``L``
-(Remark 1), and the recursion is a plain LMS. ``R_bar[u_A]`` is exact filtering
-(:class:`BlockFilter`) when ``R_bar`` is a transfer function (a DriveModel, no
-identification); otherwise it is quasi-static, ``psi_k^T theta_used(k)`` (exact
-once ``theta_used`` is constant over R's memory), whose error grows with the
-step size times R's group delay. The update is applied per sub-block of
-``B <= 40`` samples (block LMS: one ``theta`` per sub-block; sub-blocks also end
-at revolution boundaries), so the step-size bound is that of block LMS:
-``mu lambda_max(Gamma_B) < 2``, ``Gamma_B`` the ``B x B`` (Toeplitz) Gram matrix
-of ``psi`` over a block (:func:`step_size_bound`; ``mu_ub`` is checked against
-it at construction; when an identified model raises it, the step is capped at
-half the new bound); the default ``mu_ub`` is bound / 8.
-
-Model error and the delay. With ``rho_h = R/R_bar`` at harmonic h the delayed
-injection leaks into ``ebar`` through ``(R - R_bar)[u_A]``: per harmonic
-``c+ = c - a (c - c*) - a (rho - 1)(c(k - D) - c*)``, ``a = mu/2``, ``D ~ L``,
-which needs about ``a |rho - 1| D < 1``. Near lightly damped resonances a 2 %
-detuning gives ``|rho - 1|`` up to 4.5 (shahsavari2014, 50 plants), and with
-``L = N`` clusters of harmonics there grow slowly at ``mu_ub`` = bound / 8
-(plant 4, continuous adaptation: harmonics 120-130 grow, PES 3 sigma 2.7 % at
-revolution 12, 12.7 % at 27; harmonic 125 alone is stable). ``step_weights`` (ours) scale the step per harmonic:
-:func:`robust_step_weights` takes ``min(1, 1/eps_h)`` from the model alone,
-``eps_h`` the change of ``R_bar`` when its frequency axis moves by the stated
-uncertainty (:func:`model_uncertainty`; at 2 % it marks the same harmonics as
-the true ``|rho - 1| > 0.3`` of the 50 plants). Convergence at harmonic h goes
-with ``Re(rho_h)``: where the phase error nears 90 deg it is slow whatever the
-step. Beyond these conditions the divergence guard takes over.
-
-Injection. Each sub-block's answer (the samples ``L`` ahead of it) is computed
-after its update, and ``theta`` moves linearly over it, from the value of the
-previous sub-block (not a staircase), so the injection does not depend on how
-the PES arrives in calls: a step of ``theta`` modulates
-the high-harmonic carriers and leaks to low frequency, where ``R`` is ~1000x
-larger (shahsavari2014: ``|R|`` 667 track/A at 370 Hz, 0.5 at 20 kHz); with
-steps, the first revolutions of 190 harmonics at bound / 8 reached 3 sigma 2.2x
-the uncompensated, and adapting 81-190 alone left the PES worse than without.
-Values are rounded to the wire's DAC step (``info.dac_lsb``, 12-bit counts)
-by second-order error feedback (:func:`noise_shaped_quantise`): plain rounding
-adds white noise ``lsb^2/12`` that ``R`` turns into 3.1 % of track 3 sigma on
-shahsavari2014 (more than its 2.3 % floor); shaped by ``(1 - q^-1)^2`` it is 0.13 %.
-
-Variable step size (ours; the paper's subsection 12-13 is lost, see
-papers/README.md): ``V_h`` is the mean of ``ebar^2`` over the last revolution
-(moving window of N samples; ``v_h_revolutions`` M widens it to M N: one
-revolution's power scatters by ±20 % around the floor's on shahsavari2014, and
-the freeze decision with it); while adapting ``mu = min(mu_ub, rho (V_h - v_d))``;
-adaptation freezes (``mu = 0``) once ``V_h <= v_d`` and restarts when
-``V_h > V_ub = mu_ub/rho + v_d``, and when a harmonic group is activated.
-``mu`` is set once per sub-block.
-
-Staged activation (18): harmonic groups start at given revolutions; a group
-flagged ``needs_identification`` also waits for the end of the secondary-path
-initialisation.
-
-Secondary-path identification (14)-(17), :class:`SecondaryPathIdentifier`:
-ARX model of G from ``-pes`` and the plant input ``C_F[pes] + u_dac`` (C_F
-known, the drive's controller), both filtered by ``1 - q^-N`` to remove the
-periodic part, estimated by RLS from the given model's coefficients. While
-identifying, a differenced binary probe (energy at high frequency, where G is
-small, none at DC) is added to the injection. During the initialisation
-period (``P`` revolutions) the estimate is not used; afterwards (simultaneous
-adaptation) ``m_i, delta_i`` are updated each revolution from
-``R_bar = G_hat/(1 + C_F G_hat)`` at the harmonics. The equation-error estimate
-is biased by sensor noise (on graham2006, about 13 deg near the 3.3 kHz mode
-with 1e-3 track of noise and a 2e-3 A probe; 8 deg at 3e-4 track). On
-shahsavari2014 (order 14, lightly damped modes, 50.4 kHz) it is exact without
-noise but off by 170 deg at 1e-4 track: unusable there (the bench's Fig. 8).
-
-Divergence guard (ours): per revolution, the PES harmonics ``E`` (a DFT over
-the revolution) and the applied amplitudes ``U`` give the observed change
-``dE`` and the model's prediction ``-R_bar dU`` (:class:`_PhaseGuard`). A
-window of harmonics whose observed change opposes the prediction
-(``Re(conj(pred) dE) < 0``: a phase error > 90 deg) with a t-statistic below
-``-guard_threshold``, or the auxiliary-error power of each revolution (``V_h``
-when ``v_h_revolutions`` is 1) growing (:class:`GrowthGuard`: averaged over 5
-revolutions, rising in each of 3 to more than 4x its minimum since adaptation
-(re)started or the last jump), freezes the compensator and sets
-``internals()['fault']``.
+The derivations, the choices and their measured reasons: ``docs/mfxlms.md``.
 """
 
 from __future__ import annotations
@@ -114,13 +21,12 @@ from typing import TYPE_CHECKING, Any
 
 import control
 import numpy as np
-import scipy.linalg
 
 from hil.core import Channel, DriveInfo, ParameterError
 
 from .adaptive_filters import AdaptiveFilter, Lms, Nlms, Rls
 from .base import Compensator, Injection
-from .dsp import SHAPING_START, noise_shaped_quantise
+from .dsp import SHAPING_START, BlockStateSpace, noise_shaped_quantise
 from .mfxlms_core import emit, run_span, sub_block_length, variable_step_size
 
 if TYPE_CHECKING:
@@ -211,37 +117,6 @@ def filter_columns(system: control.StateSpace, u: np.ndarray) -> np.ndarray:
     return y.reshape(np.shape(u))
 
 
-class BlockFilter:
-    """A SISO discrete state space run on blocks of up to ``max_block`` samples, state kept.
-
-    Each block is two matrix products with precomputed block matrices
-    (``y = O x + T u``, ``x <- A^b x + K_b u``), exact to rounding.
-    """
-
-    def __init__(self, system: control.StateSpace, max_block: int):
-        a, b, c, d = (np.asarray(m, dtype=float) for m in (system.A, system.B, system.C, system.D))
-        powers = [np.eye(a.shape[0])]
-        for _ in range(max_block):
-            powers.append(a @ powers[-1])
-        self._obs = np.vstack([c @ p for p in powers[:max_block]])
-        markov = np.concatenate([[d[0, 0]], [(c @ p @ b)[0, 0] for p in powers[:max_block - 1]]])
-        self._toeplitz = np.tril(scipy.linalg.toeplitz(markov))
-        self._powers = np.array(powers)  # A^0 .. A^B
-        self._ctrb = np.hstack([p @ b for p in powers[max_block - 1::-1]])  # [A^{B-1} b ... b]
-        self.x = np.zeros(a.shape[0])
-
-    def arrays(self) -> tuple[np.ndarray, ...]:
-        """``(O, T, [A^0 .. A^B], K_B, x)`` for the compiled core (which advances ``x`` in place)."""
-        return self._obs, self._toeplitz, self._powers, self._ctrb, self.x
-
-    def run(self, u: np.ndarray) -> np.ndarray:
-        """Output for the input block ``u`` (``len(u) <= max_block``), advancing the state."""
-        n = u.size
-        y = self._obs[:n] @ self.x + self._toeplitz[:n, :n] @ u
-        self.x = self._powers[n] @ self.x + self._ctrb[:, self._ctrb.shape[1] - n:] @ u
-        return y
-
-
 def harmonic_response(model: Any, harmonics: np.ndarray, sectors: int, fs_hz: float) -> np.ndarray:
     """``R_bar`` at the harmonics from a DriveModel, a FrequencyResponse, a dict or an array."""
     k = np.asarray(harmonics)
@@ -316,7 +191,7 @@ class SecondaryPathIdentifier:
             raise ParameterError("id_forgetting", forgetting, "(0, 1]")
         if delta <= 0:
             raise ParameterError("id_delta", delta, "> 0")
-        self._controller = BlockFilter(controller, max_block)
+        self._controller = BlockStateSpace.of(controller, max_block)
         self.sectors, self.order = sectors, len(prior) // 2
         self.forgetting = forgetting
         self.theta = np.asarray(prior, dtype=float).copy()
@@ -344,7 +219,7 @@ class SecondaryPathIdentifier:
 
     def update(self, pes: np.ndarray, u_dac: np.ndarray) -> None:
         """Accumulate one block (<= max_block samples): PES and the injection actually applied."""
-        u_fb = self._controller.run(pes)
+        u_fb = self._controller.step(pes)
         n, big_n, b = self.order, self.sectors, len(pes)
         keep = big_n + n + b
         self._y = np.concatenate([self._y, -pes])[-keep:]
@@ -642,7 +517,7 @@ class MfxLmsCompensator(Compensator):
         can_filter = (hasattr(model, "plant") or hasattr(model, "r_model")) and self.identifier is None
         if exact_filter and not can_filter:
             raise ParameterError("exact_filter", True, "only with a DriveModel and no identification")
-        self._r_filter = (BlockFilter(process_sensitivity_system(model), update_block)
+        self._r_filter = (BlockStateSpace.of(process_sensitivity_system(model), update_block)
                           if can_filter and exact_filter is not False else None)
         self._no_filter = (np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1, 1)), np.zeros((1, 1)), np.zeros(1))
         self._guard = _PhaseGuard(h, guard_threshold) if guard else None
@@ -853,7 +728,7 @@ class MfxLmsCompensator(Compensator):
         while self._segments and self._segments[0].stop <= k + b:
             self._segments.popleft()
         if self._r_filter is not None:
-            r_u = self._r_filter.run(u_dac)  # exact R_bar[u_A] of what was applied
+            r_u = self._r_filter.step(u_dac)  # exact R_bar[u_A] of what was applied
         theta = self.filter.weights
         ebar = auxiliary_error(e, r_u, psi, theta)  # eq. (10)
         self._e_rev[s:s + b] = e

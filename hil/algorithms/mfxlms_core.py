@@ -41,7 +41,7 @@ def sub_block_length(k: int, k0: int, remaining: int, update_block: int, sectors
 @numba.njit(cache=True)
 def variable_step_size(v_h: float, adapting: bool, mu_ub: float, rho: float,
                        v_d: float) -> tuple[float, bool]:
-    """Our step-size law with hysteresis (papers/README.md): returns ``(mu, adapting)``.
+    """Our step-size law with hysteresis (docs/mfxlms.md): returns ``(mu, adapting)``.
 
     Adapting: ``mu = min(mu_ub, rho (v_h - v_d))``, freezing when ``v_h <= v_d``;
     frozen: restart when ``v_h > V_ub = mu_ub/rho + v_d``.
@@ -78,7 +78,7 @@ def _add_matvec(table_t: np.ndarray, col: int, x: np.ndarray, y: np.ndarray, out
 @numba.njit(cache=True)
 def _block_filter(obs: np.ndarray, toeplitz: np.ndarray, powers: np.ndarray, ctrb: np.ndarray,
                   x: np.ndarray, u: np.ndarray, y: np.ndarray) -> None:
-    """``mfxlms.BlockFilter.run``: ``y = O x + T u``, ``x <- A^n x + K_n u`` (x in place)."""
+    """``dsp.BlockStateSpace.step``: ``y = O x + T u``, ``x <- A^n x + K_n u`` (x in place)."""
     n, nx, width = u.size, x.size, ctrb.shape[1]
     for i in range(n):
         acc = 0.0

@@ -1,44 +1,15 @@
 """Multiple-period repetitive control: the synthesis of Pérez-Arancibia, Tsao & Gibson (2008).
 
-The plant ``G_hat`` is the map from the injection *as computed* to the PES. The
-compensator computes ``v_k`` from the PES up to ``k`` and the drive applies it
-at sample ``k + L`` on the DAC, where ``pes = S d - R dac_offset``; hence::
+``G_hat = -R z^-L`` is the map from the injection as computed to the PES (``y = w + G_hat v``).
+Synthesis: the split ``G_hat = G+ G-`` (5), the internal model ``D = prod_k (1 - q_k z^-N_k)`` (13)
+with zero-phase ``q_k`` (33), ``R_o`` (15) and ``kappa_o`` by the recursion (18),
+``K_o = kappa_o G+^-1``, eq. (20) verified on a grid. Ours: learning weights ``W_k`` and gains set
+from a ``learning_gain``, narrow ``q_k`` for non-synchronous periods, and multiples of a period where
+the look-ahead makes it non-causal. The controller runs in its block structure (ring buffers for the
+``z^-N_k``, short filters around them): :class:`RepetitiveFilter`, :class:`InternalModel`,
+:class:`PlantFilter`.
 
-    y = w + G_hat v,      G_hat = -R z^-L,      w = S d   (the disturbance at the PES)
-
-``G_hat`` is stable (the drive's own loop closes around it). Synthesis:
-
-- split ``G_hat = G+ G-`` (5): ``G-`` is a polynomial in ``z^-1`` holding the
-  delay ``z^-(L + relative degree)``, the gain and every zero with
-  ``|z| >= cancel_radius`` (outside or near the unit circle, e.g. the zero at
-  ``z = 1`` from the drive's integrator); ``G+ = B+/A`` is inverted;
-- internal model ``D = prod_k (1 - q_k z^-N_k)`` (13) with zero-phase low-pass
-  ``q_k`` (33), made causal by the delay ``z^-N_k``;
-- ``R_o`` (15), ``kappa_o`` by the recursion (18), ``K_o = kappa_o G+^-1``;
-  ``R_o D + kappa_o G- = 1`` (20) is verified on a frequency grid.
-
-Two extensions of ours, both still solutions of (20) (Theorem 1's proof only uses
-``R_k D_k + f_k G- = 1`` per period):
-
-- learning weights: ``gamma_k W_k G-*`` in place of ``gamma_k G-*`` in (14), with a zero-phase
-  ``W_k >= 0`` (:func:`learning_weight`) that flattens the learning gain ``gamma W |G-|^2``.
-  With the paper's ``W = 1`` a harmonic learns at ``gamma |G-|^2`` per period, which the zero
-  of ``G-`` at ``z = 1`` (the drive's integrator) makes tiny at low frequencies (perez2008,
-  ``L = 10``: time constants 2.6 s at 120 Hz, 13 s at 69.85 Hz); flat, the same peak gain
-  learns them in a fraction of a second, with less amplification between the notches;
-- ``gamma`` from a ``learning_gain``: the largest ``|q| gamma W |G-|^2`` (which satisfies (23)),
-  and narrow ``q_k`` (:func:`hann_q0`) for periods whose disturbance has few harmonics.
-
-Causality needs ``N_k >= delay + deg(G-) + half-span(q_k)`` (the term
-``G-* q_k z^-N_k`` of (14) must not look ahead). When the look-ahead is too
-long for that (``L = 78`` and ``N = 23`` or ``78``), the internal model of that
-period uses the smallest multiple ``c_k N_k`` that is causal (``multiples``):
-its comb still notches every harmonic of ``fs/N_k``, plus the ones in between.
-This is our extension, not the paper's.
-
-The controller runs in its block structure (ring buffers for the ``z^-N_k``,
-short FIR/IIR filters around them), see :class:`RepetitiveFilter`; multiplied-out
-transfer functions are used only on frequency grids.
+The derivations, the choices and their measured reasons: ``docs/arc.md``.
 """
 
 from __future__ import annotations
@@ -53,6 +24,8 @@ import scipy.signal
 
 from hil.core import ParameterError
 from hil.model.rational import fit_rational, sos_state_space, zpk_of_state_space
+
+from .dsp import BlockStateSpace, Ring
 
 #: default zero-phase low-pass q0 of eq. (33)
 Q0_TAPS = (0.2, 0.6, 0.2)
@@ -572,93 +545,6 @@ def minimum_variance_floor(plant: Plant, spectrum, points: int = 1 << 16) -> flo
 
 # --------------------------------------------------------------------------- block structure
 
-class Ring:
-    """Ring buffer of one signal, indexed by absolute sample; zeros before the first sample.
-
-    Every value is stored twice (at ``i mod C`` and ``i mod C + C``) so any window of at most
-    ``C`` samples is one contiguous slice.
-    """
-
-    def __init__(self, capacity: int):
-        self.capacity = int(capacity)
-        self.buf = np.zeros(2 * self.capacity)
-        self.count = 0
-        self._windows: dict[tuple[int, int], np.ndarray] = {}
-
-    def reset(self) -> None:
-        self.buf[:] = 0.0
-        self.count = 0
-
-    def push(self, values: np.ndarray) -> None:
-        n, c = len(values), self.capacity
-        p = self.count % c
-        if p + n <= c:
-            self.buf[p:p + n] = values
-            self.buf[p + c:p + c + n] = values
-        else:
-            idx = (p + np.arange(n)) % c
-            self.buf[idx] = values
-            self.buf[idx + c] = values
-        self.count += n
-
-    def _span(self, first: int, stop: int) -> np.ndarray:
-        """``x_first .. x_{stop-1}`` (all pushed, at most ``capacity`` old)."""
-        if stop > self.count or first < self.count - self.capacity:
-            raise RuntimeError("ring buffer read outside its history")  # a bug, not a user error
-        p = first % self.capacity
-        return self.buf[p:p + stop - first]
-
-    def fir(self, taps: np.ndarray, lag: int, start: int, n: int) -> np.ndarray:
-        """``y_s = sum_i taps[i] x_{s - lag - i}`` for ``s`` in ``[start, start + n)``."""
-        return np.convolve(self._span(start - lag - taps.size + 1, start + n - lag), taps, mode="valid")
-
-    def window(self, start: int, n: int, width: int) -> np.ndarray:
-        """Rows ``[x_s, x_{s-1}, ..., x_{s-width+1}]`` for ``s`` in ``[start, start + n)`` (pushed)."""
-        vals = self._span(start - width + 1, start + n)
-        key = (n, width)
-        if key not in self._windows:
-            self._windows[key] = np.arange(n)[:, None] + np.arange(width - 1, -1, -1)[None, :]
-        return vals[self._windows[key]]
-
-
-class SosFilter:
-    """IIR filter in second-order sections, with its state kept between blocks.
-
-    Runs as a block recursion of its state space (``y = O x + H u``, ``x <- A^n x + Gamma u``
-    for a block of ``n``): two small products per block instead of a section-by-section loop.
-    """
-
-    def __init__(self, sos: np.ndarray):
-        self.sos = np.asarray(sos, dtype=float)
-        self._abcd = sos_state_space(self.sos)
-        self.x = np.zeros(self._abcd[0].shape[0])
-        self._blocks: dict[int, tuple[np.ndarray, ...]] = {}
-
-    def reset(self) -> None:
-        self.x[:] = 0.0
-
-    def _block(self, n: int) -> tuple[np.ndarray, ...]:
-        if n not in self._blocks:
-            a, b, c, d = self._abcd
-            powers = [np.eye(a.shape[0])]
-            for _ in range(n):
-                powers.append(a @ powers[-1])
-            markov = [d] + [float((c @ powers[i] @ b)[0, 0]) for i in range(n - 1)]
-            h = np.zeros((n, n))
-            for i in range(n):
-                h[i, :i + 1] = markov[i::-1]
-            obs = np.vstack([c @ powers[i] for i in range(n)])
-            gamma = np.hstack([powers[n - 1 - j] @ b for j in range(n)])
-            self._blocks[n] = (obs, h, powers[n], gamma)
-        return self._blocks[n]
-
-    def step(self, x: np.ndarray) -> np.ndarray:
-        obs, h, a_n, gamma = self._block(len(x))
-        y = obs @ self.x + h @ x
-        self.x = a_n @ self.x + gamma @ x
-        return y
-
-
 class PlantFilter:
     """``G_hat`` in the time domain: ring buffer for ``z^-delay`` and the rational part in sections.
 
@@ -668,7 +554,7 @@ class PlantFilter:
     def __init__(self, plant: Plant, max_chunk: int):
         self.delay = plant.delay
         self.ring = Ring(plant.delay + max_chunk)
-        self.sos = SosFilter(plant.sos())
+        self.sos = BlockStateSpace(*sos_state_space(plant.sos()), max_chunk)
         self._one = np.ones(1)
 
     def reset(self) -> None:
@@ -716,7 +602,7 @@ class RepetitiveFilter:
         limit = min(s.t_lag for s in self.stages)
         self.max_chunk = limit if max_chunk is None else min(int(max_chunk), limit)
         self.rings = [Ring(s.history + self.max_chunk) for s in self.stages]
-        self.g_plus_inv = SosFilter(design.g_plus_inv)
+        self.g_plus_inv = BlockStateSpace(*sos_state_space(design.g_plus_inv), max_chunk or 1)
 
     def reset(self) -> None:
         self.g_plus_inv.reset()
