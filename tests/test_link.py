@@ -201,3 +201,20 @@ def test_drive_status_counters_wrap_and_are_differenced():
     again._frame(codec.DriveStatus(state=codec.DriveState.IDLE, flags=codec.StatusFlags(0), late=500, lost=7,
                                    clamped=0))
     assert again.counters.drive_status["drive_late"] == 65636
+
+
+def test_dac_saturation_flag_reaches_the_method():
+    # DRIVE_STATUS's DAC_SATURATED flag (one revolution) is counted and told to a DAC method, which backs off
+    told = []
+
+    class Method:
+        channel = Channel.DAC
+
+        def report_saturation(self, events):
+            told.append(events)
+
+    loop = CompensatorLoop.__new__(CompensatorLoop)
+    loop.counters, loop._status_raw, loop.compensator, loop.pes_next = LoopCounters(), None, Method(), None
+    for flags in (codec.StatusFlags.DAC_SATURATED, codec.StatusFlags(0), codec.StatusFlags.DAC_SATURATED):
+        loop._frame(codec.DriveStatus(state=codec.DriveState.ENGAGED, flags=flags, late=0, lost=0, clamped=0))
+    assert told == [1, 1] and loop.counters.drive_saturated_revolutions == 2

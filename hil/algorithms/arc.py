@@ -317,7 +317,7 @@ class ArcCompensator(Compensator):
             self.theta if anchor is None else anchor, theta)
 
     def report_saturation(self, events: int) -> None:
-        """DAC-saturation events seen by the drive since the last report (counted; shrink ``theta``)."""
+        """DAC saturation the drive saw (the loop passes its DRIVE_STATUS flag): counted; shrinks ``theta``."""
         if events < 0:
             raise ParameterError("events", events, ">= 0")
         if events:

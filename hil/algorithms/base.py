@@ -77,6 +77,13 @@ class Compensator(ABC):
         """Small dict of method internals for telemetry (numbers only)."""
         return {}
 
+    def report_saturation(self, events: int) -> None:
+        """The drive saw its DAC saturate in ``events`` revolutions (DRIVE_STATUS flag); default: nothing.
+
+        A feedback method whose injection feeds its own estimator (ARC) must back off.
+        """
+        return None
+
     def table_since(self, sample: int) -> int | None:
         """First sample of the fixed injection table in effect at ``sample``, or ``None`` where the
         injection is not one table held (it adapts every sample, or excites): the service's RRO/NRRO

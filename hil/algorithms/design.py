@@ -18,8 +18,7 @@ comes from the model file (what the drive measured), none from a preset. Our cho
   (or the operator's frequencies), ``K_o`` from the fitted ``R``, ``Q`` by inverse QR-RLS; the
   margins of the loop on the fitted model and on its uncertainty corners (:mod:`.margins`) are
   checked before it engages (the auto learning gains lowered until they meet the floor, else the
-  design is refused with the margins) and kept above the floor while ``Q`` adapts (no margin penalty
-  in the inverse QR-RLS: the guard does its work).
+  design is refused with the margins) and kept above the floor while ``Q`` adapts.
 """
 
 from __future__ import annotations
@@ -120,10 +119,8 @@ def design_arc(model: DriveModelFile, info: DriveInfo, lookahead: int,
         periods = periods_from_lines(model.lines, info.sectors, info.fs_hz)
     else:
         periods = [info.sectors] + [p for p in periods_from_hz(periods_hz, info.fs_hz) if p != info.sectors]
-    # the guard holds the margin floor; the inverse QR-RLS's own margin penalty would cost 1.7 % more
-    # 3-sigma for the same floor (perez2008, L = 5: 0.976 of Q = 0's with it, 0.960 without)
     return {"plant": model, "periods": periods, "adapt": "qrrls", "n_q": 64,
-            "margin_models": uncertainty_corners(model), "margin_weight": 0.0}
+            "margin_models": uncertainty_corners(model)}
 
 
 DESIGNS = {"ilc": design_ilc, "mfxlms": design_mfxlms, "arc": design_arc}

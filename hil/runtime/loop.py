@@ -64,6 +64,7 @@ class LoopCounters:
     pes_reordered: int = 0  # PES batches that came late (placed, or dropped if already passed)
     pes_stalls: int = 0  # PES arrival gaps longer than the loop's ``stall_s`` (latency spikes)
     drive_rejected_revolutions: int = 0  # DRIVE_STATUS frames flagging frames the drive rejected
+    drive_saturated_revolutions: int = 0  # DRIVE_STATUS frames flagging DAC saturation (told to the method)
     sent_batches: int = 0
     clamped: int = 0  # samples limited by the safety limits
     late: int = 0  # batches whose answer left later than the slack allows (our estimate)
@@ -73,6 +74,7 @@ class LoopCounters:
         return {"pes_batches": self.pes_batches, "pes_lost": self.pes_lost, "pes_dropped": self.pes_dropped,
                 "pes_reordered": self.pes_reordered, "pes_stalls": self.pes_stalls,
                 "drive_rejected_revolutions": self.drive_rejected_revolutions,
+                "drive_saturated_revolutions": self.drive_saturated_revolutions,
                 "sent_batches": self.sent_batches,
                 "clamped": self.clamped, "late": self.late, **self.drive_status}
 
@@ -226,6 +228,10 @@ class CompensatorLoop:
             self._status_raw = raw
             self.counters.drive_status = {"drive_state": int(f.state), "drive_flags": int(f.flags), **totals}
             self.counters.drive_rejected_revolutions += codec.StatusFlags.REJECTED in f.flags
+            if codec.StatusFlags.DAC_SATURATED in f.flags:
+                self.counters.drive_saturated_revolutions += 1
+                if self.compensator is not None and self.compensator.channel is Channel.DAC:
+                    self.compensator.report_saturation(1)
             self.status_sample = self.pes_next or 0
             if self.compensator is not None and f.state != codec.DriveState.ENGAGED:
                 raise LinkFault(f"the drive is no longer engaged ({codec.DriveState(f.state).name}): "
