@@ -1,41 +1,12 @@
 """Codec of the drive <-> compensator CAN protocol; ``drive.dbc`` is its reference.
 
-All signals are little-endian (Intel), ids are 11-bit standard. Samples are 12-bit
-signed raw counts in ``[-2047, 2047]`` (-2048 is unused so the range is symmetric);
-the physical scale of each stream is stated by the drive in DRIVE_INFO.
+Little-endian signals, 11-bit ids; samples are 12-bit signed counts in ``[-2047, 2047]``, scaled by
+what the drive states in DRIVE_INFO. PES and injection batches (5 samples classic, 40 FD) are the
+hot path: their bit layout is read from the DBC once and packed with integer shifts (one frame) or
+numpy bit matrices (many frames, :func:`pack_batches` / :func:`unpack_batches`); every other message
+goes through cantools. :func:`decode` raises only :class:`FrameError`, whatever the bytes.
 
-======  ================  ==========  ==============================================
-id      message           direction   payload
-======  ================  ==========  ==============================================
-0x100   PES_BATCH         drive→comp  seq u4 @0, pes_0..4 s12 @4 + 12 i (8 bytes)
-0x110   INJ_DAC_BATCH     comp→drive  seq u4 @0, inj_0..4 s12 @4 + 12 i (8 bytes)
-0x111   INJ_REF_BATCH     comp→drive  as INJ_DAC_BATCH
-0x102   PES_BATCH_FD      drive→comp  seq u4 @0, pes_0..39 s12 (CAN FD, 64 bytes)
-0x112   INJ_DAC_BATCH_FD  comp→drive  seq u4 @0, inj_0..39 s12 (CAN FD, 64 bytes)
-0x113   INJ_REF_BATCH_FD  comp→drive  as INJ_DAC_BATCH_FD
-0x080   ENGAGE            comp→drive  command u8, channel u8, lookahead u16, start_sample u32
-0x081   ENGAGE_ACK        drive→comp  result u8, channel u8, lookahead u16, start_sample u32
-0x180   DRIVE_SYNC        drive→comp  sample_index u32 (of sector 0), revolution u32
-0x181   DRIVE_STATUS      drive→comp  state u8, flags 5 x u1, late u16, lost u16, clamped u16
-0x190   COMP_HEARTBEAT    comp→drive  state u8, counter u8, late u16, lost u16, errors u16
-0x1A0   INFO_REQUEST      comp→drive  page u8 (0xFF = all), 1 byte
-0x1A1   DRIVE_INFO        drive→comp  page u8 multiplexer, then the page's values
-======  ================  ==========  ==============================================
-
-The drive sends DRIVE_SYNC once per revolution just before the first PES batch of
-that revolution, and DRIVE_STATUS once per revolution; the compensator sends
-COMP_HEARTBEAT once per revolution. DRIVE_STATUS counters (late, lost, clamped) count
-since the drive started, modulo 65536 (the compensator adds up their differences);
-COMP_HEARTBEAT's (late, lost, errors) saturate at 65535 (:func:`encode` saturates any
-counter above it). DRIVE_INFO pages: 0 version, batch,
-sectors, rpm; 1..7 one float32 each (fs_hz, pes_lsb_track, dac_lsb, dac_full_scale,
-ref_lsb_track, ref_full_scale_track, track_pitch_m); 8..10 the preset name, 7 ASCII
-bytes each, NUL padded. Non-batch messages are the same in both layouts.
-
-Batches are the hot path: their bit layout is read from the DBC signals once at
-import and packed with integer shifts (one frame) or numpy bit matrices (many
-frames, :func:`pack_batches` / :func:`unpack_batches`); every other message goes
-through cantools. :func:`decode` raises only :class:`FrameError`, whatever the bytes.
+The message table and the timing of each message: ``docs/protocol.md``.
 """
 
 from __future__ import annotations
