@@ -55,7 +55,8 @@ from hil.runtime.loop import CompensatorLoop, request_info
 from hil.runtime.persistence import StateStore
 from hil.runtime.recording import load_run
 from hil.runtime.safety import SafetyLimits
-from hil.runtime.service import FaultPolicy, Service
+from hil.runtime.service import Service
+from hil.runtime.states import FaultPolicy
 
 from . import progress
 from .harness import drive_process

@@ -28,6 +28,7 @@ import os
 import re
 import shutil
 import tempfile
+import threading
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -220,3 +221,55 @@ class StateStore:
             pass
         finally:
             os.close(fd)
+
+
+class Autosaver:
+    """Writes the latest state handed to it from a background thread: a slow disk (fsync) never
+    stalls the loop; a state not yet written when a newer one comes is skipped."""
+
+    def __init__(self, store: StateStore):
+        self.store = store
+        self.error: str | None = None  # the last failure, for the loop to raise an alarm
+        self._pending: tuple | None = None  # (generation, save arguments)
+        self._cv = threading.Condition()
+        self.writing = threading.Lock()  # held while a state is written (by this thread or a direct save)
+        self.generation = self.written = 0  # of the last state handed over / written: an older one is skipped
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="hil-autosave", daemon=True)
+        self._thread.start()
+
+    def put(self, *args: Any) -> None:
+        with self._cv:
+            self.generation += 1
+            self._pending = (self.generation, args)
+            self._cv.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while self._pending is None and not self._closed:
+                    self._cv.wait()
+                if self._pending is None:
+                    return
+                (generation, args), self._pending = self._pending, None
+            with self.writing:
+                if generation < self.written:
+                    continue
+                try:
+                    self.store.save(*args)
+                except (OSError, ParameterError) as exc:
+                    self.error = str(exc)
+                self.written = generation
+
+    def direct(self) -> None:
+        """A newer state is being written directly (hold :attr:`writing`): anything pending is older."""
+        with self._cv:
+            self.generation += 1
+            self._pending, self.written = None, self.generation
+
+    def close(self) -> None:
+        """Write what is pending, then stop."""
+        with self._cv:
+            self._closed = True
+            self._cv.notify()
+        self._thread.join(10.0)

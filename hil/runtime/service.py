@@ -21,20 +21,20 @@ returns. Adaptation is frozen while the data is bad: from any lost, dropped or
 rejected frame, or injection the drive reports lost or late (it then held the
 last value: the PES does not answer what was sent), until one whole revolution
 of PES has been clean. While a method runs its learned state is
-saved whenever it changed (at most every ``autosave_revolutions``), so a killed
-service restarted with the same state directory resumes it.
+saved whenever it changed (at most every ``autosave_revolutions``, by
+:class:`~.persistence.Autosaver`), so a killed service restarted with the same state directory
+resumes it. The verbs are :class:`~.handlers.CommandHandler`'s; the state machine's data (states,
+transitions, the guard, the fault policy) is in :mod:`.states`.
 """
 
 from __future__ import annotations
 
 import contextlib
 import sys
-import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
 from typing import Any
 
 import can
@@ -42,136 +42,19 @@ import numpy as np
 
 from hil.algorithms import registry
 from hil.algorithms.base import Compensator, Replay, ZeroInjection
-from hil.algorithms.commissioning import Budget, Commissioning, CommissioningError
+from hil.algorithms.commissioning import Commissioning, CommissioningError
 from hil.algorithms.stats import RevolutionAccumulator, harmonic_amplitudes, three_sigma_pct
-from hil.commands.protocol import VERBS, CommandError, make_reply
 from hil.core import SCHEMA_VERSION, Channel, ParameterError
 from hil.model.drive_model import DriveModelFile, ModelFileError
 from hil.protocol.link import Link
 
+from .handlers import CommandHandler
 from .loop import CompensatorLoop, LinkFault
-from .persistence import StateError, StateStore
+from .persistence import Autosaver, StateStore
 from .safety import SafetyLimits
+from .states import RUNNING, FaultPolicy, Guard, ServiceStatus, Transition
 
-RUNNING = ("identifying", "learning", "adapting")
-#: parameters of the ``commission`` verb: the :class:`Budget` fields and the excitation's largest amplitude
-COMMISSION_PARAMS = ("pes_3sigma_ratio", "pes_abs_max_track", "seconds", "baseline_revolutions", "amplitude")
-#: a design not done by then is waited for while the link is served (a refusal of bad parameters is faster)
-QUICK_DESIGN_S = 0.2
 HISTORY_LIMIT = 4096  #: revolutions of per-revolution stats kept in :attr:`Service.history` (~1 KB each)
-
-
-@dataclass
-class Transition:
-    """What to do once the ramp-out has reached zero."""
-
-    compensator: Compensator | None  # None: stay at zero (stopped / fault)
-    state: str
-    method: str | None
-
-
-@dataclass
-class Guard:
-    """Divergence guard: PES 3-sigma of a revolution above ``factor`` x the baseline.
-
-    Parameters are "good" while the PES 3-sigma is at most the baseline and within ``margin`` of
-    the best revolution since the method started (a slow divergence is not yet above the baseline).
-    """
-
-    factor: float = 2.5
-    margin: float = 1.25
-    baseline: float | None = None  # PES 3-sigma [track] before the method started
-    best: float | None = None  # lowest PES 3-sigma of a revolution since the method started
-    good: dict | None = None  # last parameters taken while the PES was good
-
-
-@dataclass(frozen=True)
-class FaultPolicy:
-    """Detection of link faults and recovery (see the module doc).
-
-    Parameters
-    ----------
-    timeout_s : no PES for this long is a lost link, ``> 0``
-    status_revolutions : no DRIVE_STATUS for this many revolutions of PES is a lost heartbeat, ``>= 2``
-    retry_s : wait before each reconnection attempt, ``>= 0``; the default outlasts the drive's own
-        watchdog (1 s, then a one-revolution ramp), so the drive is at zero before it is engaged again
-    autosave_revolutions : while a method runs, save its learned state when it changed, at most once
-        every this many revolutions, ``>= 0`` (0: only on stop, hold and close)
-    """
-
-    timeout_s: float = 1.0
-    status_revolutions: int = 8
-    retry_s: float = 1.5
-    autosave_revolutions: int = 8
-
-    def __post_init__(self):
-        for name, ok, allowed in (("timeout_s", self.timeout_s > 0, "> 0 s"),
-                                  ("status_revolutions", self.status_revolutions >= 2, ">= 2 revolutions"),
-                                  ("retry_s", self.retry_s >= 0, ">= 0 s"),
-                                  ("autosave_revolutions", self.autosave_revolutions >= 0, ">= 0 revolutions")):
-            if not ok:
-                raise ParameterError(name, getattr(self, name), allowed)
-
-
-class _Autosaver:
-    """Writes the latest state handed to it from a background thread: a slow disk (fsync) never
-    stalls the loop; a state not yet written when a newer one comes is skipped."""
-
-    def __init__(self, store: StateStore):
-        self.store = store
-        self.error: str | None = None  # the last failure, for the loop to raise an alarm
-        self._pending: tuple | None = None  # (generation, save arguments)
-        self._cv = threading.Condition()
-        self.writing = threading.Lock()  # held while a state is written (by this thread or a direct save)
-        self.generation = self.written = 0  # of the last state handed over / written: an older one is skipped
-        self._closed = False
-        self._thread = threading.Thread(target=self._run, name="hil-autosave", daemon=True)
-        self._thread.start()
-
-    def put(self, *args: Any) -> None:
-        with self._cv:
-            self.generation += 1
-            self._pending = (self.generation, args)
-            self._cv.notify()
-
-    def _run(self) -> None:
-        while True:
-            with self._cv:
-                while self._pending is None and not self._closed:
-                    self._cv.wait()
-                if self._pending is None:
-                    return
-                (generation, args), self._pending = self._pending, None
-            with self.writing:
-                if generation < self.written:
-                    continue
-                try:
-                    self.store.save(*args)
-                except (OSError, ParameterError) as exc:
-                    self.error = str(exc)
-                self.written = generation
-
-    def direct(self) -> None:
-        """A newer state is being written directly (hold :attr:`writing`): anything pending is older."""
-        with self._cv:
-            self.generation += 1
-            self._pending, self.written = None, self.generation
-
-    def close(self) -> None:
-        """Write what is pending, then stop."""
-        with self._cv:
-            self._closed = True
-            self._cv.notify()
-        self._thread.join(10.0)
-
-
-@dataclass
-class ServiceStatus:
-    state: str = "idle"
-    method: str | None = None
-    params: dict = field(default_factory=dict)
-    revolution: int = 0
-    alarm: str | None = None
 
 
 class Service:
@@ -208,6 +91,7 @@ class Service:
                  policy: FaultPolicy | None = None, reopen: Callable[[], Link] | None = None,
                  model: DriveModelFile | None = None):
         self.policy = policy or FaultPolicy()
+        self.handler = CommandHandler(self)
         self.reopen = reopen
         for method in registry.methods():  # import them now: a first start must not stall the engaged link
             registry.compensator_class(method)
@@ -242,7 +126,7 @@ class Service:
         self._own_link = False
         self._closing = False
         self._saved: dict | None = None  # the state saved last (autosave skips an unchanged one)
-        self._autosaver = _Autosaver(store) if store is not None and self.policy.autosave_revolutions else None
+        self._autosaver = Autosaver(store) if store is not None and self.policy.autosave_revolutions else None
         self._saved_rev = self._revolutions = 0  # revolutions seen (monotonic across reconnections)
         self.loop.on_injection = self._record_injection
         #: the drive model the methods are designed from (commissioned, loaded from the state directory or given)
@@ -312,27 +196,12 @@ class Service:
             return "identifying"
         return "learning" if comp.channel is Channel.REF else "adapting"
 
-    # ---- commands ----------------------------------------------------------------------------
+    # ---- commands (the verbs: hil/runtime/handlers.py) ----------------------------------------
     def request(self, verb: str, params: dict[str, Any] | None = None, built: Future | None = None) -> dict[str, Any]:
-        """Apply one command; always a reply (``ok``, ``state``, ``error``); a refused one changes nothing.
+        """Apply one command (:class:`~.handlers.CommandHandler`); always a reply, a refused one changes nothing.
 
         ``built``: for ``start``, its design already under way (:meth:`_design`)."""
-        handler = getattr(self, f"_cmd_{verb}", None) if verb in VERBS else None
-        if handler is None:
-            return make_reply(self.state, CommandError("verb", " | ".join(VERBS), f"unknown verb {verb!r}"))
-        if params is not None and not isinstance(params, dict):
-            return make_reply(self.state, CommandError("params", "one JSON object", f"{type(params).__name__}"))
-        try:
-            data = handler(dict(params or {}), built) if built is not None else handler(dict(params or {}))
-        except (ParameterError, CommandError) as exc:
-            return make_reply(self.state, exc)
-        except StateError as exc:
-            return make_reply(self.state, CommandError("state", "state learned on this drive", str(exc)))
-        except OSError as exc:
-            return make_reply(self.state, CommandError("state_dir", "a writable state directory", str(exc)))
-        if verb in ("start", "stop", "reset", "load"):
-            self._resume = None  # the operator's choice, not what ran before a link fault, follows recovery
-        return make_reply(self.state, **(data or {}))
+        return self.handler.handle(verb, params, built)
 
     def start(self, comp: Compensator, method: str) -> None:
         """Ramp the current injection out and ``comp`` in as it is; the guard keeps its baseline."""
@@ -346,56 +215,6 @@ class Service:
         if self._designer is None:
             self._designer = ThreadPoolExecutor(1, thread_name_prefix="hil-design")
         return self._designer.submit(registry.build, method, self.info, self.loop.lookahead, params, self.model)
-
-    @staticmethod
-    def _start_params(params: dict) -> tuple[str, bool, dict]:
-        """``start``'s method, its restore flag and the method's own parameters, checked (``params`` untouched)."""
-        rest = dict(params)
-        method, restore = rest.pop("method", None), rest.pop("restore", True)
-        if not isinstance(restore, bool):
-            raise ParameterError("restore", restore, "true | false")
-        if not isinstance(method, str) or method not in registry.methods():
-            raise ParameterError("method", method, " | ".join(registry.methods()))
-        return method, restore, rest
-
-    def _cmd_start(self, params: dict, built: Future | None = None) -> dict:
-        method, restore, params = self._start_params(params)
-        design = built or self._design(method, params)
-        with contextlib.suppress(TimeoutError):
-            design.exception(timeout=QUICK_DESIGN_S)  # bad parameters are refused at once, nothing served
-        if not design.done() and not self._serving:  # a caller outside run(): the link is served meanwhile
-            self.run(until=lambda s: design.done())
-        try:
-            comp = design.result()  # nothing changed yet
-        except ParameterError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - a value the method's checks did not foresee
-            raise ParameterError("params", params, f"valid parameters of {method} ({type(exc).__name__}: {exc})") \
-                from exc
-        restored = False
-        if restore and self.store is not None:
-            try:
-                saved_method, state = self.store.load(self.drive_key, self.info, method)
-                comp.restore(state)
-                restored = True
-            except StateError:
-                pass
-        self.start(comp, method)
-        self.status.params = params
-        return {"method": method, "restored": restored}
-
-    def _cmd_commission(self, params: dict) -> dict:
-        if self.state not in ("idle", "stopped", "fault") or self.transition is not None:
-            raise CommandError("state", "idle | stopped | fault", f"cannot commission while {self.state}")
-        unknown = sorted(set(params) - set(COMMISSION_PARAMS))
-        if unknown:
-            raise ParameterError(unknown[0], params[unknown[0]], "one of " + ", ".join(COMMISSION_PARAMS))
-        amplitude = params.pop("amplitude", 0.5)
-        plan = Commissioning(self.info, self.loop.lookahead, Budget(**params), amplitude)
-        self.commissioning = plan
-        self.guard = Guard(baseline=self.guard.baseline)
-        self._ramp_to(Transition(plan.step, "commissioning", "commission"))
-        return {"stage": plan.stage, "budget": dict(vars(plan.budget)), "amplitude": amplitude}
 
     def commission(self, params: dict[str, Any] | None = None,
                    progress: Callable[[dict], None] | None = None) -> DriveModelFile:
@@ -434,58 +253,6 @@ class Service:
             model.save(self.store.model_path(self.drive_key))
         self.use_model(model)
         self._ramp_to(Transition(None, "idle", None))
-
-    def _cmd_stop(self, params: dict) -> dict:
-        if self.commissioning is not None:
-            self.commissioning.abort("stopped by the operator")
-            self.commissioning = None
-        self._try_save()
-        self._ramp_to(Transition(None, "stopped", None))
-        return {}
-
-    def _cmd_hold(self, params: dict) -> dict:
-        comp = self.loop.compensator
-        if self.state not in RUNNING:
-            raise CommandError("state", "identifying | learning | adapting", f"cannot hold while {self.state}")
-        comp.freeze(True)
-        self._try_save()
-        self._set_state("holding")
-        return {}
-
-    def _cmd_resume(self, params: dict) -> dict:
-        if self.state != "holding":
-            raise CommandError("state", "holding", f"cannot resume while {self.state}")
-        comp = self.loop.compensator
-        comp.freeze(False)
-        self._set_state(self._running_state(comp))
-        return {}
-
-    def _cmd_reset(self, params: dict) -> dict:
-        self._ramp_to(Transition(None, "idle", None))
-        self.status.alarm = None
-        return {}
-
-    def _cmd_status(self, params: dict) -> dict:
-        comp = self.loop.compensator
-        return {"method": self.status.method, "revolution": self.status.revolution, "alarm": self.status.alarm,
-                "internals": comp.internals() if comp is not None else {}, "link": self._link_stats(),
-                "commissioning": self.commissioning.progress() if self.commissioning is not None else None,
-                "model": self.model.summary() if self.model is not None else None}
-
-    def _cmd_save(self, params: dict) -> dict:
-        if self.store is None:
-            raise CommandError("save", "a service started with --state-dir", "no state directory configured")
-        return {"saved": self._save()}
-
-    def _cmd_load(self, params: dict) -> dict:
-        if self.store is None:
-            raise CommandError("load", "a service started with --state-dir", "no state directory configured")
-        method, state = self.store.load(self.drive_key, self.info, self.status.method)
-        comp = registry.build(method, self.info, self.loop.lookahead, self.status.params
-                              if method == self.status.method else {}, self.model)
-        comp.restore(state)
-        self._ramp_to(Transition(comp, self._running_state(comp), method))
-        return {"method": method}
 
     def _save(self) -> bool:
         comp = self.loop.compensator
@@ -757,7 +524,7 @@ class Service:
                 cmd = pending.command
                 if cmd.verb == "start":
                     with contextlib.suppress(ParameterError):  # else refused at once, below
-                        method, _, params = self._start_params(cmd.params)
+                        method, _, params = CommandHandler.start_params(cmd.params)
                         self._designing.append((pending, self._design(method, params)))
                         continue
                 pending.reply(self.request(cmd.verb, cmd.params))
