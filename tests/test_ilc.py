@@ -15,11 +15,11 @@ import scipy.linalg
 
 from hil.algorithms.ilc import (
     IlcCompensator,
+    _inverse_lines,
     averaged_step_size,
     circular_filter,
     ilc_update,
     learning_filter,
-    learning_filter_fft,
     learning_filter_response,
     repeatable_pes,
     robust_modification,
@@ -43,6 +43,15 @@ from tests.test_identification import (
 )
 
 EXACT = FrequencyResponse(HARMONICS, S_EXACT, N, FS)
+
+
+def learning_filter_fft(values, sectors: int, harmonics=None, weights=None) -> np.ndarray:
+    """The test's oracle: ``learning_filter``'s ``theta`` by numpy's complex inverse FFT (the IDFT (19))."""
+    h, inv = _inverse_lines(values, sectors, harmonics, weights)
+    spectrum = np.zeros(sectors, dtype=complex)
+    spectrum[sectors - h] = np.conj(inv)
+    spectrum[h] = inv  # the Nyquist line (N even) is its own mirror
+    return np.fft.ifft(spectrum).real
 
 
 def random_response(sectors: int, seed: int) -> np.ndarray:

@@ -4,6 +4,7 @@ import dataclasses
 import json
 from typing import NamedTuple
 
+import control
 import numpy as np
 import pytest
 
@@ -14,7 +15,6 @@ from firmware_sim.preset import load_preset
 from hil.algorithms.dsp import SHAPING_START, noise_shaped_quantise
 from hil.algorithms.mfxlms import (
     MfxLmsCompensator,
-    filter_columns,
     filtered_regressor_table,
     model_uncertainty,
     parse_harmonics,
@@ -26,6 +26,19 @@ from hil.algorithms.mfxlms import (
 from hil.bench.mfxlms_plots import plot_figures
 from hil.core import Channel, ParameterError
 from hil.model.response import FrequencyResponse
+
+
+def filter_columns(system: control.StateSpace, u: np.ndarray) -> np.ndarray:
+    """The test's oracle: exact response of a SISO discrete ``system`` to each column of ``u`` (zero initial state)."""
+    a, b, c, d = (np.asarray(m, dtype=float) for m in (system.A, system.B, system.C, system.D))
+    u2 = np.asarray(u, dtype=float).reshape(len(u), -1)
+    x = np.zeros((a.shape[0], u2.shape[1]))
+    y = np.empty_like(u2)
+    for k, uk in enumerate(u2):
+        y[k] = c @ x + d[0, 0] * uk
+        x = a @ x + b * uk
+    return y.reshape(np.shape(u))
+
 
 PRESET = load_preset("graham2006")
 MODEL = DriveModel.from_preset(PRESET)
@@ -436,7 +449,7 @@ def _first_trip(guard, powers) -> int | None:
 
 
 def test_growth_guard_ignores_noise_floor_scatter_and_catches_growth():
-    from hil.algorithms.mfxlms import GrowthGuard
+    from hil.algorithms.divergence import GrowthGuard
 
     rng = np.random.default_rng(0)
     # V_h at the noise floor: gamma(4) scatter (coefficient of variation 0.5, wider than the 0.35 the soak

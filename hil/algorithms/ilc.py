@@ -72,15 +72,6 @@ def learning_filter(values: Any, sectors: int, harmonics: Any = None, weights: A
     return theta - theta.mean()  # eq. (15): zero DC gain, sum(theta) = 0
 
 
-def learning_filter_fft(values: Any, sectors: int, harmonics: Any = None, weights: Any = None) -> np.ndarray:
-    """Same ``theta`` as :func:`learning_filter`, by numpy's complex inverse FFT (the IDFT (19))."""
-    h, inv = _inverse_lines(values, sectors, harmonics, weights)
-    spectrum = np.zeros(sectors, dtype=complex)
-    spectrum[sectors - h] = np.conj(inv)
-    spectrum[h] = inv  # the Nyquist line (N even) is its own mirror
-    return np.fft.ifft(spectrum).real
-
-
 def learning_filter_response(theta: np.ndarray, harmonics: Any) -> np.ndarray:
     """``G_f(e^{j w_k}, theta) = sum_m theta_m e^{-j w_k m}`` at rotation harmonics ``k``."""
     return np.fft.fft(np.asarray(theta, dtype=float))[np.asarray(harmonics, dtype=int)]

@@ -6,7 +6,7 @@ with the filtered regressor ``psi = R_bar[phi]`` (7)-(9) and the auxiliary error
 ``ebar_k = e_k + R_bar[u_A]_k - theta^T psi_k``, which absorbs the look-ahead ``L`` (Remark 1).
 Ours: the variable step size with its dead band (the paper's text of it is lost), per-harmonic step
 weights, block updates with ``theta`` ramped over each block, noise-shaped rounding to the wire's
-DAC step, and the divergence guards (:class:`_PhaseGuard`, :class:`GrowthGuard`). Staged
+DAC step, and the divergence guards (:class:`PhaseGuard`, :class:`GrowthGuard`). Staged
 activation (18); secondary-path identification (14)-(17), :class:`SecondaryPathIdentifier`.
 
 The derivations, the choices and their measured reasons: ``docs/mfxlms.md``.
@@ -14,7 +14,6 @@ The derivations, the choices and their measured reasons: ``docs/mfxlms.md``.
 
 from __future__ import annotations
 
-import time
 from collections import deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -26,15 +25,16 @@ from hil.core import Channel, DriveInfo, ParameterError
 
 from .adaptive_filters import AdaptiveFilter, Lms, Nlms, Rls
 from .base import Compensator, Injection
+from .divergence import GrowthGuard, PhaseGuard
 from .dsp import SHAPING_START, BlockStateSpace, noise_shaped_quantise
-from .mfxlms_core import emit, run_span, sub_block_length, variable_step_size
+from .mfxlms_core import MAX_BLOCK, emit, run_span, sub_block_length, variable_step_size
+from .secondary_path import SecondaryPathIdentifier
 
 if TYPE_CHECKING:
     from hil.model.drive_model import DriveModelFile as DriveModel
 
 ALGORITHMS = ("mfxlms", "lms", "nlms", "rls")
 CORES = ("compiled", "numpy")
-MAX_BLOCK = 40
 NLMS_EPS = 1e-12
 
 
@@ -105,18 +105,6 @@ def process_sensitivity_system(model: Any) -> control.StateSpace:
     return control.feedback(model.plant, model.controller)
 
 
-def filter_columns(system: control.StateSpace, u: np.ndarray) -> np.ndarray:
-    """Exact response of a SISO discrete ``system`` to each column of ``u`` (zero initial state)."""
-    a, b, c, d = (np.asarray(m, dtype=float) for m in (system.A, system.B, system.C, system.D))
-    u2 = np.asarray(u, dtype=float).reshape(len(u), -1)
-    x = np.zeros((a.shape[0], u2.shape[1]))
-    y = np.empty_like(u2)
-    for k, uk in enumerate(u2):
-        y[k] = c @ x + d[0, 0] * uk
-        x = a @ x + b * uk
-    return y.reshape(np.shape(u))
-
-
 def harmonic_response(model: Any, harmonics: np.ndarray, sectors: int, fs_hz: float) -> np.ndarray:
     """``R_bar`` at the harmonics from a DriveModel, a FrequencyResponse, a dict or an array."""
     k = np.asarray(harmonics)
@@ -170,184 +158,6 @@ def step_size_bound(psi_table: np.ndarray, block: int) -> float:
     lam = max(np.linalg.eigvalsh(g @ g.T)[-1] for g in
               (np.take(psi_table, np.arange(s, s + block) % n, axis=0) for s in (0, 1)))
     return 2.0 / lam
-
-
-class SecondaryPathIdentifier:
-    """ARX model of the plant from closed-loop data with the periodic part removed, eqs. (14)-(17).
-
-    Regression of ``y_k = -pes_k`` on ``[y_{k-1} .. y_{k-n}, ubar_{k-1} .. ubar_{k-n}]``
-    (15), ``ubar = C_F[pes] + u_dac`` the plant input, everything filtered by
-    ``1 - q^-N`` (17). ``b_0`` of (14) is dropped: the ZOH plant is strictly
-    proper and ``ubar_k`` carries C_F's feedthrough of the current noise, which
-    would bias it. RLS (forgetting ``gamma``, ``P_0 = delta I``, initial
-    estimate ``prior``) in information form: the weighted normal equations are
-    accumulated per block and solved on demand, the same estimate as
-    sample-by-sample RLS at a fraction of the cost.
-    """
-
-    def __init__(self, controller: control.StateSpace, sectors: int, prior: np.ndarray,
-                 forgetting: float = 1.0, delta: float = 1e8, max_block: int = MAX_BLOCK):
-        if not 0 < forgetting <= 1:
-            raise ParameterError("id_forgetting", forgetting, "(0, 1]")
-        if delta <= 0:
-            raise ParameterError("id_delta", delta, "> 0")
-        self._controller = BlockStateSpace.of(controller, max_block)
-        self.sectors, self.order = sectors, len(prior) // 2
-        self.forgetting = forgetting
-        self.theta = np.asarray(prior, dtype=float).copy()
-        self.info = np.eye(self.theta.size) / delta
-        self.rhs = self.info @ self.theta
-        self.reset_history()
-
-    @staticmethod
-    def prior_from_plant(plant: control.StateSpace, order: int) -> np.ndarray:
-        """ARX coefficients ``[theta_y, theta_u]`` of a strictly proper plant, zero-padded to ``order``."""
-        tf = control.ss2tf(plant)
-        num, den = np.asarray(tf.num[0][0], float), np.asarray(tf.den[0][0], float)
-        num, den = num / den[0], den / den[0]
-        n = den.size - 1
-        if order < n:
-            raise ParameterError("id_order", order, f">= plant order {n}")
-        theta_y, theta_u = np.zeros(order), np.zeros(order)
-        theta_y[:n] = -den[1:]
-        theta_u[n - num.size:n] = num  # coefficient of q^-i at index i - 1
-        return np.concatenate([theta_y, theta_u])
-
-    def reset_history(self) -> None:
-        """Forget the signal history (after a gap in the samples)."""
-        self._y, self._u = np.zeros(0), np.zeros(0)
-
-    def update(self, pes: np.ndarray, u_dac: np.ndarray) -> None:
-        """Accumulate one block (<= max_block samples): PES and the injection actually applied."""
-        u_fb = self._controller.step(pes)
-        n, big_n, b = self.order, self.sectors, len(pes)
-        keep = big_n + n + b
-        self._y = np.concatenate([self._y, -pes])[-keep:]
-        self._u = np.concatenate([self._u, u_fb + u_dac])[-keep:]
-        rows = min(b, self._y.size - big_n - n)
-        if rows <= 0:
-            return
-        m = rows + n
-        dy = self._y[-m:] - self._y[-m - big_n:-big_n]  # (1 - q^-N), eq. (17)
-        du = self._u[-m:] - self._u[-m - big_n:-big_n]
-        wy = np.lib.stride_tricks.sliding_window_view(dy, n + 1)[:, ::-1]
-        wu = np.lib.stride_tricks.sliding_window_view(du, n + 1)[:, ::-1]
-        reg = np.hstack([wy[:, 1:], wu[:, 1:]])
-        w = self.forgetting ** np.arange(rows - 1, -1, -1)
-        g = self.forgetting ** rows
-        self.info = g * self.info + (reg.T * w) @ reg
-        self.rhs = g * self.rhs + (reg.T * w) @ wy[:, 0]
-
-    def solve(self) -> np.ndarray:
-        """The current estimate ``theta_g``."""
-        self.theta = np.linalg.solve(self.info, self.rhs)
-        return self.theta
-
-    def plant_response(self, z: np.ndarray) -> np.ndarray:
-        """``G_hat(z) = B(z^-1) / A(z^-1)`` of the current estimate."""
-        powers = np.asarray(z)[:, None] ** -np.arange(1, self.order + 1)
-        return (powers @ self.theta[self.order:]) / (1.0 - powers @ self.theta[:self.order])
-
-    def state(self) -> dict[str, Any]:
-        return {"theta": self.theta.tolist(), "info": self.info.tolist(), "rhs": self.rhs.tolist()}
-
-    def set_state(self, state: dict[str, Any]) -> None:
-        self.theta, self.info, self.rhs = (np.asarray(state[k], dtype=float)
-                                           for k in ("theta", "info", "rhs"))
-
-
-class GrowthGuard:
-    """The growth rule of the divergence guard: the auxiliary-error power ``V_h`` per revolution,
-    averaged over ``smoothing`` revolutions, rising in each of ``revolutions`` revolutions to more
-    than ``factor`` times its minimum since the guard was (re)started. A jump by more than ``jump``
-    in one revolution is a change of the disturbance, not growth: the guard restarts.
-
-    The average matters: one revolution's ``V_h`` at the noise floor scatters 0.4x-2x its mean, and
-    its minimum with a chance rise tripped the rule (3 in 340 MFX-LMS starts of the soak).
-    """
-
-    def __init__(self, revolutions: int = 3, factor: float = 4.0, jump: float = 3.0, smoothing: int = 5):
-        self.factor, self.jump = factor, jump
-        self._recent: deque[float] = deque(maxlen=smoothing)  # V_h of the last revolutions
-        self._means: deque[float] = deque(maxlen=revolutions + 1)
-        self._min = np.inf
-
-    def reset(self) -> None:
-        self._recent.clear()
-        self._means.clear()
-        self._min = np.inf
-
-    def update(self, power: float) -> float | None:
-        """Account for one revolution's ``V_h`` while adapting; the growth ratio when the rule trips."""
-        if self._recent and power > self.jump * self._recent[-1]:
-            self.reset()
-        self._recent.append(power)
-        if len(self._recent) < self._recent.maxlen:
-            return None
-        mean = float(np.mean(self._recent))
-        self._means.append(mean)
-        self._min = min(self._min, mean)
-        m = np.asarray(self._means)
-        if m.size == self._means.maxlen and np.all(np.diff(m) > 0) and m[-1] > self.factor * self._min:
-            return m[-1] / self._min
-        return None
-
-
-class _PhaseGuard:
-    """Observed vs predicted per-revolution change of the PES harmonics (complex amplitudes).
-
-    Two regressions of the observed change ``dE(r)`` on the model's prediction
-    ``-R_bar dU``: on this revolution's ``dU(r)`` and on the previous one's
-    ``dU(r - 1)``. The first is biased towards a false alarm when the
-    disturbance itself changes (the adaptation answers it within the
-    revolution), the second when successive changes alternate (a fast RLS);
-    a fault needs both significantly negative. The t-statistics pool the
-    harmonics of a window of ``2 pool + 1`` (a model error is smooth in
-    frequency), with the noise from the regressions' residuals.
-    """
-
-    def __init__(self, size: int, threshold: float, forgetting: float = 0.9, pool: int = 4):
-        self.threshold, self.forgetting = threshold, forgetting
-        self._box = np.ones(2 * pool + 1)
-        self._window = np.convolve(np.ones(size), self._box, "same")
-        self.reset()
-
-    def reset(self) -> None:
-        self._prev: tuple[np.ndarray, np.ndarray] | None = None
-        self._pred: np.ndarray | None = None
-        self._stats = [[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]]  # s, p, q, n for lags 0 and 1
-
-    def _t(self, stats: list, pred: np.ndarray, obs: np.ndarray) -> np.ndarray | None:
-        lam = self.forgetting
-        for j, x in enumerate((np.conj(pred) * obs, np.abs(pred) ** 2, np.abs(obs) ** 2, 1.0)):
-            stats[j] = lam * stats[j] + x
-        s, p, q, n = stats
-        if n < 1.5:
-            return None
-        p = np.maximum(p, 1e-300)
-        rss = np.maximum(q - np.abs(s) ** 2 / p, 0.0) / (n - 1.0)
-        noise = np.convolve(rss, self._box, "same") / self._window
-        return np.convolve(s.real, self._box, "same") / np.sqrt(
-            np.convolve(p * noise / 2, self._box, "same") + 1e-300)
-
-    def update(self, e: np.ndarray, u: np.ndarray, r_bar: np.ndarray) -> tuple[int, float] | None:
-        """Returns ``(index, cos)`` of a harmonic whose phase mismatch exceeds 90 deg, else None."""
-        prev, self._prev = self._prev, (e, u)
-        if prev is None:
-            return None
-        obs, pred = e - prev[0], -r_bar * (u - prev[1])
-        lagged, self._pred = self._pred, pred
-        if lagged is None:
-            return None
-        t_now, t_lag = self._t(self._stats[0], pred, obs), self._t(self._stats[1], lagged, obs)
-        if t_now is None or t_lag is None:
-            return None
-        t = np.maximum(t_now, t_lag)
-        i = int(np.argmin(t))
-        if t[i] < -self.threshold:
-            s = self._stats[0][0][i]
-            return i, float(s.real / max(abs(s), 1e-300))
-        return None
 
 
 @dataclass
@@ -520,7 +330,7 @@ class MfxLmsCompensator(Compensator):
         self._r_filter = (BlockStateSpace.of(process_sensitivity_system(model), update_block)
                           if can_filter and exact_filter is not False else None)
         self._no_filter = (np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1, 1)), np.zeros((1, 1)), np.zeros(1))
-        self._guard = _PhaseGuard(h, guard_threshold) if guard else None
+        self._guard = PhaseGuard(h, guard_threshold) if guard else None
         self._rng = np.random.default_rng(seed)
         self._probe_bit = 1.0
         self._limit = np.floor(info.full_scale(Channel.DAC) / info.dac_lsb) * info.dac_lsb
@@ -878,35 +688,3 @@ class MfxLmsCompensator(Compensator):
             "adapting": int(self.adapting), "revolution": int(self._revolution), "clipped": self.clipped,
             "fault": self.fault,
         }
-
-
-def cost_per_sample(harmonics: int = 190, algorithm: str = "mfxlms", block: int = MAX_BLOCK,
-                    samples: int = 8000, repeats: int = 3, seed: int = 0, core: str | None = None) -> float:
-    """CPU seconds per PES sample of :meth:`MfxLmsCompensator.process` on synthetic data (best of ``repeats``).
-
-    CPU time of this process (``time.process_time``), so other jobs on the machine do not count.
-
-    A synthetic drive with ``N = 2 harmonics + 20`` sectors, a smooth measured-style
-    ``R_bar`` (quasi-static (10)), random PES in blocks of ``block`` samples,
-    adaptation always on (v_d = 0), guard on; ``core`` as the compensator's. The
-    first block of each repeat is not timed (it compiles the core if needed).
-    """
-    sectors = 2 * harmonics + 20
-    info = DriveInfo(preset="synthetic", fs_hz=120.0 * sectors, sectors=sectors, rpm=7200.0,
-                     track_pitch_m=1e-7, pes_lsb_track=1 / 1024, dac_lsb=1e-5, dac_full_scale=1.0,
-                     ref_lsb_track=1 / 1024, ref_full_scale_track=1.0)
-    k = np.arange(1, harmonics + 1)
-    r_bar = 10.0 / k * np.exp(-1j * (0.5 + 0.02 * k))
-    rng = np.random.default_rng(seed)
-    pes = 0.01 * rng.standard_normal(samples + block)
-    best = np.inf
-    for _ in range(repeats):
-        comp = MfxLmsCompensator(info, block, r_bar, f"1-{harmonics}", algorithm=algorithm,
-                                 update_block=min(block, MAX_BLOCK), core=core)
-        comp.prime(0)
-        comp.process(0, pes[:block])  # warm-up
-        t0 = time.process_time()
-        for i in range(block, samples - block + 1, block):
-            comp.process(i, pes[i:i + block])
-        best = min(best, (time.process_time() - t0) / ((samples // block - 1) * block))
-    return best

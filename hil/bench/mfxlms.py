@@ -29,15 +29,18 @@ draws the paper's figures (:mod:`hil.bench.mfxlms_plots`).
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from firmware_sim.drive import EmulatedDrive
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
 from hil.algorithms.base import ZeroInjection
-from hil.algorithms.mfxlms import HarmonicGroup, MfxLmsCompensator, cost_per_sample
+from hil.algorithms.mfxlms import MAX_BLOCK, HarmonicGroup, MfxLmsCompensator
 from hil.algorithms.registry import build
 from hil.algorithms.stats import three_sigma_pct
+from hil.core import DriveInfo
 from hil.runtime.loop import LinkFault
 
 from . import progress
@@ -290,3 +293,34 @@ def _identify(preset: str, nominal: DriveModel, harmonics: tuple[int, ...], plan
     g = DriveModel.from_preset(p, plant).plant_response(k * p.spin_hz)
     return np.degrees(np.angle(g / holder[0].plant_estimate()))
 
+
+def cost_per_sample(harmonics: int = 190, algorithm: str = "mfxlms", block: int = MAX_BLOCK,
+                    samples: int = 8000, repeats: int = 3, seed: int = 0, core: str | None = None) -> float:
+    """CPU seconds per PES sample of :meth:`MfxLmsCompensator.process` on synthetic data (best of ``repeats``).
+
+    CPU time of this process (``time.process_time``), so other jobs on the machine do not count.
+
+    A synthetic drive with ``N = 2 harmonics + 20`` sectors, a smooth measured-style
+    ``R_bar`` (quasi-static (10)), random PES in blocks of ``block`` samples,
+    adaptation always on (v_d = 0), guard on; ``core`` as the compensator's. The
+    first block of each repeat is not timed (it compiles the core if needed).
+    """
+    sectors = 2 * harmonics + 20
+    info = DriveInfo(preset="synthetic", fs_hz=120.0 * sectors, sectors=sectors, rpm=7200.0,
+                     track_pitch_m=1e-7, pes_lsb_track=1 / 1024, dac_lsb=1e-5, dac_full_scale=1.0,
+                     ref_lsb_track=1 / 1024, ref_full_scale_track=1.0)
+    k = np.arange(1, harmonics + 1)
+    r_bar = 10.0 / k * np.exp(-1j * (0.5 + 0.02 * k))
+    rng = np.random.default_rng(seed)
+    pes = 0.01 * rng.standard_normal(samples + block)
+    best = np.inf
+    for _ in range(repeats):
+        comp = MfxLmsCompensator(info, block, r_bar, f"1-{harmonics}", algorithm=algorithm,
+                                 update_block=min(block, MAX_BLOCK), core=core)
+        comp.prime(0)
+        comp.process(0, pes[:block])  # warm-up
+        t0 = time.process_time()
+        for i in range(block, samples - block + 1, block):
+            comp.process(i, pes[i:i + block])
+        best = min(best, (time.process_time() - t0) / ((samples // block - 1) * block))
+    return best
