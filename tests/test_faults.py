@@ -12,6 +12,7 @@ import pytest
 from firmware_sim.fault_proxy import DOWN, UP, FaultProxy, LinkFaults
 from hil.algorithms.base import Injection, ZeroInjection
 from hil.bench import faults
+from hil.bench.faults.common import _address as address
 from hil.bench.harness import drive_process
 from hil.core import Channel, ParameterError
 
@@ -205,7 +206,7 @@ def test_proxy_severs_at_the_chosen_time_and_serves_again(drive):
     from hil.protocol.link import Link
     from hil.runtime.loop import CompensatorLoop, LinkFault
 
-    with FaultProxy(faults._address(drive), sever_after_s=0.3) as px:
+    with FaultProxy(address(drive), sever_after_s=0.3) as px:
         t0 = time.perf_counter()
         with Link.open(px.url) as link:
             loop = CompensatorLoop(link, timeout_s=0.3)
