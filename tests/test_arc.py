@@ -493,8 +493,22 @@ def test_auto_learning_gains_back_off_until_the_margins_meet_the_floor():
     truth = truth_model("untuned-c")
     info = truth.info
     comp = registry.build("arc", info, info.sectors, {}, truth)
-    assert comp.learning_gain_scale == 0.25
+    assert comp.learning_gain_scale == 0.25 and comp.rotation_q_half_span == 0
     own = DriveModel.from_preset(load_preset("untuned-c"))  # the emulator's exact loop: an independent check
     assert abs(loop_margins(comp.design, own).phase_deg) == pytest.approx(29.57, abs=0.02)
     with pytest.raises(ParameterError, match="phase_margin_deg': 28.46"):  # the operator's own gains: refused
         registry.build("arc", info, info.sectors, {"learning_gain": [0.02, 0.05, 0.05]}, truth)
+
+
+def test_auto_design_narrows_the_rotation_q_when_lower_gains_are_not_enough():
+    """untuned-a's exact model with a 31 deg floor: every gain-only rung stays below it (30.13 deg at 1/2, the
+    best), a Hann q0 of half-span 8 at a quarter gain gives 31.30 deg; 31.5 deg is beyond the drive's own 31.65
+    deg less what any plug-in costs, so it is refused with the rungs it tried."""
+    truth = truth_model("untuned-a")
+    info = truth.info
+    comp = registry.build("arc", info, info.sectors, {"margin_floor": [1.48, 31.0]}, truth)
+    assert (comp.learning_gain_scale, comp.rotation_q_half_span) == (0.25, 8)
+    exact = DriveModel.from_preset(load_preset("untuned-a"))  # an independent evaluation of the same margins
+    assert abs(loop_margins(comp.design, exact).phase_deg) == pytest.approx(31.30, abs=0.02)
+    with pytest.raises(ParameterError, match="tried 8 ways"):
+        registry.build("arc", info, info.sectors, {"margin_floor": [1.48, 31.5]}, truth)

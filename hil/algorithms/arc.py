@@ -36,6 +36,7 @@ from .repetitive import (
     RepetitiveDesign,
     RepetitiveFilter,
     design_repetitive,
+    hann_q0,
     plant_from_frequency_response,
     plant_from_model,
     q_filter,
@@ -44,8 +45,11 @@ from .repetitive import (
 ADAPT = ("none", "lms", "qrrls")
 ROTATION_Q0 = (0.1, 0.8, 0.1)  # q0 of eq. (33) for the rotation period (default q)
 PENALTY_ROWS = 5  # data rows of the inverse QR-RLS per pseudo-row of the margin penalty
-#: scales of the auto learning gains tried in turn until the design's margins meet the floor (ours)
-GAIN_BACKOFF = (1.0, 0.5, 0.25, 0.125)
+#: (scale of the auto learning gains, Hann half-span of the rotation period's q or None: ROTATION_Q0),
+#: tried in turn until the design's margins meet the floor (ours; untuned-a's commissioned model passes
+#: at (0.25, 8): 29.65 deg worst corner, against 28.54 deg with the auto design)
+DESIGN_BACKOFF = ((1.0, None), (0.5, None), (0.25, None), (0.125, None), (0.25, 4), (0.25, 8), (0.25, 16),
+                  (0.25, 32))
 
 
 def _plant_of(plant: Any, lookahead: int, fit_order: int) -> Plant:
@@ -100,8 +104,9 @@ class ArcCompensator(Compensator):
     gammas, cancel_radius, weights : see :func:`design_repetitive`
     learning_gain : see :func:`design_repetitive`; default ``"auto"``: 0.02 for the rotation
         period, 0.05 for the others (whose narrow ``q`` leaves a shorter learning weight); with
-        ``margin_models`` and ``gammas="auto"`` scaled by 1/2, 1/4, 1/8 in turn while the design's
-        margins are below ``margin_floor`` (``GAIN_BACKOFF``; the scale is in :meth:`internals`)
+        ``margin_models`` and ``gammas="auto"`` lowered (and, with ``q="auto"``, the rotation
+        period's ``q`` narrowed) while the design's margins are below ``margin_floor``
+        (``DESIGN_BACKOFF``; the rung taken is in :meth:`internals`)
     q : see :func:`design_repetitive`; default ``"auto"``: for the rotation period ``info.sectors``
         (its RRO has every harmonic) eq. (33) with ``q0 = 0.1 z^-1 + 0.8 + 0.1 z`` (``ROTATION_Q0``:
         the paper's 0.2/0.6/0.2 leaves ``1 - q`` up to 0.41 near Nyquist, more than a small learning
@@ -165,35 +170,14 @@ class ArcCompensator(Compensator):
         if shaping is not None and (int(shaping) != shaping or not 0 <= shaping <= 8):
             raise ParameterError("shaping", shaping, "None or an integer 0..8")
         periods = (info.sectors,) if periods is None else tuple(periods)
-        if isinstance(q, str) and q == "auto":
-            q = [q_filter(ROTATION_Q0) if n_k == info.sectors else "narrow" for n_k in periods]
         self.adapt, self.n_q, self.backoff = adapt, int(n_q), float(saturation_backoff)
         if int(margin_check_revolutions) != margin_check_revolutions or margin_check_revolutions < 1:
             raise ParameterError("margin_check_revolutions", margin_check_revolutions, "integer >= 1")
         self._check_every = int(margin_check_revolutions)
         self._revolution_samples = 0
         self._since_check = 0
-        auto = isinstance(learning_gain, str) and learning_gain == "auto"
-        if auto:
-            learning_gain = [0.02 if n_k == info.sectors else 0.05 for n_k in periods]
-        scales = GAIN_BACKOFF if auto and isinstance(gammas, str) and margin_models is not None else (1.0,)
-        family, self.guard = None, None
-        for scale in scales:  # the auto learning gains, lowered until the margins meet the floor
-            self.design: RepetitiveDesign = design_repetitive(
-                plant, periods, gammas, q, cancel_radius,
-                [g * scale for g in learning_gain] if auto else learning_gain, weights)
-            self.learning_gain_scale = scale
-            if margin_models is None:
-                break
-            family = (LoopFamily(self.design, margin_models, q_taps=self.n_q + 1) if family is None
-                      else family.for_design(self.design))
-            try:
-                self.guard = MarginGuard(family, tuple(margin_floor))
-                break
-            except ParameterError as exc:
-                if scale == scales[-1]:
-                    tried = f" (auto learning gains tried down to {scale} of their own)" if len(scales) > 1 else ""
-                    raise ParameterError(exc.field, exc.value, exc.allowed + tried) from exc
+        self._design_within_margins(plant, periods, gammas, q, cancel_radius, learning_gain, weights,
+                                    margin_models, tuple(margin_floor))
         if rows_per_update is not None and (int(rows_per_update) != rows_per_update or rows_per_update < 1):
             raise ParameterError("rows_per_update", rows_per_update, "None or an integer >= 1")
         self.rows_per_update = None if rows_per_update is None else int(rows_per_update)
@@ -247,6 +231,47 @@ class ArcCompensator(Compensator):
         self._next: int | None = None
         self._error_power = 0.0
         self._w_power = 0.0
+
+    def _design_within_margins(self, plant: Plant, periods: tuple[int, ...], gammas: Any, q: Any,
+                               cancel_radius: float, learning_gain: Any, weights: Any,
+                               margin_models: Sequence[Any] | None, floor: tuple[float, ...]) -> None:
+        """``self.design`` (and ``self.guard``): the first rung of ``DESIGN_BACKOFF`` whose margins meet the floor.
+
+        Only the auto settings are changed (``learning_gain``, ``q`` and ``gammas`` ``"auto"``): the
+        learning gains lowered, then the rotation period's ``q`` narrowed (a Hann ``q0`` of the half-span
+        given: the internal model leaves the harmonics near the crossover alone); a design given by the
+        operator is checked as it is.
+        """
+        rotation = self.info.sectors
+        auto_q = isinstance(q, str) and q == "auto"
+        auto_gain = isinstance(learning_gain, str) and learning_gain == "auto"
+        gains = [0.02 if n_k == rotation else 0.05 for n_k in periods] if auto_gain else learning_gain
+        ladder = [(1.0, None)]
+        if auto_gain and isinstance(gammas, str) and margin_models is not None:
+            ladder = [rung for rung in DESIGN_BACKOFF if auto_q or rung[1] is None]
+        family = None
+        for scale, half_span in ladder:
+            q_k = q if not auto_q else [
+                q_filter(ROTATION_Q0 if half_span is None else hann_q0(half_span)) if n_k == rotation else "narrow"
+                for n_k in periods]
+            self.design: RepetitiveDesign = design_repetitive(
+                plant, periods, gammas, q_k, cancel_radius, [g * scale for g in gains] if auto_gain else gains,
+                weights)
+            self.learning_gain_scale, self.rotation_q_half_span = scale, half_span or 0
+            if margin_models is None:
+                self.guard = None
+                return
+            family = (LoopFamily(self.design, margin_models, q_taps=self.n_q + 1) if family is None
+                      else family.for_design(self.design))
+            try:
+                self.guard = MarginGuard(family, floor)
+                return
+            except ParameterError as exc:
+                if (scale, half_span) == ladder[-1] or not family.own_loop_meets(floor):
+                    tried = (f" (the auto design tried {len(ladder)} ways: learning gains down to 1/8, the "
+                             f"rotation q narrowed to a Hann half-span of {half_span})"
+                             if (scale, half_span) == ladder[-1] and len(ladder) > 1 else "")
+                    raise ParameterError(exc.field, exc.value, exc.allowed + tried) from exc
 
     def _penalty_rows(self, plant: Plant, weight: float, band: tuple[float, float] | None) -> np.ndarray | None:
         """Rows ``sqrt(lambda_j) u_j / sqrt(p)`` of ``P / p`` (eigen-decomposition) or None."""
@@ -440,7 +465,8 @@ class ArcCompensator(Compensator):
 
     def internals(self) -> dict[str, Any]:
         guard = {} if self.guard is None else {**self.guard.margins, "margin_limited": self.guard.limited,
-                                               "learning_gain_scale": self.learning_gain_scale}
+                                               "learning_gain_scale": self.learning_gain_scale,
+                                               "rotation_q_half_span": self.rotation_q_half_span}
         return {
             **guard,  # the applied Q's, on the fitted model and its uncertainty corners
             "q_norm": float(np.linalg.norm(self.theta)),

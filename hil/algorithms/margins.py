@@ -146,6 +146,10 @@ class LoopFamily:
         own, factor = self._paths[index]
         return frequency_margins(own if v is None else own + factor * v, self.freq_hz)
 
+    def own_loop_meets(self, floor: tuple[float, float]) -> bool:
+        """Whether the drive's own loop (no plug-in) meets ``floor`` on every model."""
+        return all(meets(m, floor) for m in self.margins(plug_in=False))
+
     def margins(self, q_response: np.ndarray | None = None, plug_in: bool = True) -> list[Margins]:
         """Margins per model (``plug_in=False``: the drive's own loop, ``v = 0``)."""
         v = self.plug_in(q_response) if plug_in else None
@@ -220,9 +224,8 @@ class MarginGuard:
         self.margins = self.design_margins = summary(at_zero)
         if not all(meets(m, floor) for m in at_zero):
             own = summary(family.margins(plug_in=False))
-            why = (" The drive's own loop is below the floor already: no plug-in can meet it "
-                   "(margin_floor sets another)" if not (own["worst_gain_margin_db"] > floor[0]
-                                                         and own["worst_phase_margin_deg"] > floor[1]) else "")
+            why = ("" if family.own_loop_meets(floor) else " The drive's own loop is below the floor already: "
+                   "no plug-in can meet it (margin_floor sets another)")
             raise ParameterError("margins", {**{k: round(v, 2) for k, v in self.margins.items()},
                                              **{f"drive_own_{k}": round(v, 2) for k, v in own.items()}},
                                  f"gain margin > {floor[0]} dB and phase margin > {floor[1]} deg on the fitted "
