@@ -16,7 +16,8 @@ from hil.algorithms import registry
 from hil.algorithms.arc import ArcCompensator, wiener_q
 from hil.algorithms.dsp import ShapedQuantiser, noise_shaping_filter
 from hil.algorithms.margins import loop_margins, margin_grid
-from hil.algorithms.repetitive import Plant, output_sensitivity, plant_from_model
+from hil.algorithms.repetitive import Plant, plant_from_model
+from hil.algorithms.repetitive_analysis import output_sensitivity
 from hil.bench.truth import truth_model
 from hil.core import Channel, ParameterError
 from hil.model.response import FrequencyResponse

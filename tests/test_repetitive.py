@@ -14,17 +14,15 @@ from hil.algorithms.dsp import BlockStateSpace
 from hil.algorithms.margins import frequency_margins, loop_margins
 from hil.algorithms.repetitive import (
     Plant,
-    RepetitiveFilter,
     design_repetitive,
     hann_q0,
     learning_weight,
-    minimum_variance_floor,
-    output_sensitivity,
     plant_from_frequency_response,
     plant_from_model,
     q_filter,
-    residual_attenuation,
 )
+from hil.algorithms.repetitive_analysis import minimum_variance_floor, output_sensitivity, residual_attenuation
+from hil.algorithms.repetitive_filters import RepetitiveFilter
 from hil.core import ParameterError
 from hil.model.rational import sos_state_space
 

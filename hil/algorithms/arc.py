@@ -30,17 +30,15 @@ from .base import Compensator, Injection
 from .dsp import Ring, ShapedQuantiser, noise_shaping_filter
 from .margins import MARGIN_FLOOR, LoopFamily, MarginGuard
 from .repetitive import (
-    InternalModel,
     Plant,
-    PlantFilter,
     RepetitiveDesign,
-    RepetitiveFilter,
     design_repetitive,
     hann_q0,
     plant_from_frequency_response,
     plant_from_model,
     q_filter,
 )
+from .repetitive_filters import InternalModel, PlantFilter, RepetitiveFilter
 
 ADAPT = ("none", "lms", "qrrls")
 ROTATION_Q0 = (0.1, 0.8, 0.1)  # q0 of eq. (33) for the rotation period (default q)
@@ -74,7 +72,7 @@ def wiener_q(design: RepetitiveDesign, spectrum, n_q: int, points: int = 1 << 15
     """The FIR ``Q`` of order ``n_q`` that minimises eq. (28) for a known disturbance, and ``E y^2``.
 
     ``y = (R_o - Q G_hat) D w`` (``G_hat = G``) for a stationary ``w`` of spectrum ``spectrum(f)``
-    (see :func:`~.repetitive.minimum_variance_floor`): the normal equations of the Wiener filter
+    (see :func:`~.repetitive_analysis.minimum_variance_floor`): the normal equations of the Wiener filter
     with regressor ``G_hat D w`` and desired signal ``R_o D w``, on ``points`` frequencies.
     What the adaptive filters estimate on line; returns ``(theta, variance)``.
     """

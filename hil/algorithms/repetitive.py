@@ -5,9 +5,8 @@ Synthesis: the split ``G_hat = G+ G-`` (5), the internal model ``D = prod_k (1 -
 with zero-phase ``q_k`` (33), ``R_o`` (15) and ``kappa_o`` by the recursion (18),
 ``K_o = kappa_o G+^-1``, eq. (20) verified on a grid. Ours: learning weights ``W_k`` and gains set
 from a ``learning_gain``, narrow ``q_k`` for non-synchronous periods, and multiples of a period where
-the look-ahead makes it non-causal. The controller runs in its block structure (ring buffers for the
-``z^-N_k``, short filters around them): :class:`RepetitiveFilter`, :class:`InternalModel`,
-:class:`PlantFilter`.
+the look-ahead makes it non-causal. The controller runs in its block structure
+(:mod:`.repetitive_filters`); its analysis is in :mod:`.repetitive_analysis`.
 
 The derivations, the choices and their measured reasons: ``docs/arc.md``.
 """
@@ -23,9 +22,7 @@ import numpy as np
 import scipy.signal
 
 from hil.core import ParameterError
-from hil.model.rational import fit_rational, sos_state_space, zpk_of_state_space
-
-from .dsp import BlockStateSpace, Ring
+from hil.model.rational import fit_rational, zpk_of_state_space
 
 #: default zero-phase low-pass q0 of eq. (33)
 Q0_TAPS = (0.2, 0.6, 0.2)
@@ -483,142 +480,3 @@ def design_repetitive(plant: Plant, periods: Sequence[int], gammas: str | Sequen
     if not resid < 1e-6:
         raise ParameterError("periods", periods, f"a design with R_o D + kappa_o G- = 1 (residual {resid:.3g})")
     return design
-
-
-# --------------------------------------------------------------------------- analysis
-
-def output_sensitivity(design: RepetitiveDesign, freq_hz: np.ndarray, plant_response: np.ndarray | None = None,
-                       q_response: np.ndarray | None = None) -> np.ndarray:
-    """``zeta = 1/(1 - G v)`` of eq. (9) with ``v = -K/(1 - K G_hat)``, ``K = K_o + Q D`` (25).
-
-    ``plant_response``: the true ``G`` at ``freq_hz`` (default ``G_hat``: then
-    ``zeta_o = R_o D`` (10)); ``q_response``: ``Q(e^jw)`` (default ``Q = 0``).
-    """
-    th = design.plant.theta(np.atleast_1d(freq_hz))
-    rd = design.r_o(th) * design.d(th)  # = 1 - K_o G_hat, eq. (20)
-    if plant_response is None and q_response is None:
-        return rd
-    ghat = design.plant.response(freq_hz)
-    g = ghat if plant_response is None else np.asarray(plant_response)
-    k = design.k_o(th)
-    one_minus_kghat = rd
-    if q_response is not None:
-        qd = np.asarray(q_response) * design.d(th)
-        k = k + qd
-        one_minus_kghat = rd - qd * ghat
-    return one_minus_kghat / (one_minus_kghat + k * g)
-
-
-def residual_attenuation(design: RepetitiveDesign, disturbance_hz: float | np.ndarray) -> np.ndarray:
-    """``|zeta_o|`` (with ``G_hat = G``) at a disturbance frequency, e.g. 70 Hz against notches of 69.8507 Hz."""
-    return np.abs(output_sensitivity(design, np.atleast_1d(np.asarray(disturbance_hz, dtype=float))))
-
-
-def minimum_variance_floor(plant: Plant, spectrum, points: int = 1 << 16) -> float:
-    """Infimum of ``E y^2``, ``y = (1 - G_hat K) w``, over every stable causal ``K`` (the H2 problem (27)).
-
-    ``spectrum(freq_hz)``: the spectrum ``Phi(f) >= 0`` of the stationary ``w`` (``var w`` is its
-    mean over ``[0, fs/2]``; white noise of variance ``s^2`` has ``Phi = s^2``). With the
-    minimum-phase spectral factor ``W`` (``|W|^2 = Phi``, by the cepstrum) and
-    ``G_hat = G_i G_o`` (inner ``G_i``: ``z^-delay`` and the all-pass factors of the zeros outside
-    the unit circle), ``||W - G_hat K W||_2 = ||G_i^~ W - G_o K W||_2`` and the infimum is the
-    energy of the anticausal part of ``G_i^~ W`` (zeros on the unit circle, like ``z = 1``, cost
-    nothing in the infimum). Periodic components are not part of ``Phi``: they cost nothing either.
-    """
-    m = int(points)
-    theta = 2 * np.pi * np.arange(m) / m
-    f = np.abs(np.where(theta > np.pi, theta - 2 * np.pi, theta)) * plant.fs_hz / (2 * np.pi)
-    phi = np.asarray(spectrum(np.maximum(f, 1e-9 * plant.fs_hz)), dtype=float)
-    if phi.shape != f.shape or not np.all(np.isfinite(phi)) or np.min(phi) <= 0:
-        raise ParameterError("spectrum", "values", "finite > 0 at every frequency")
-    cep = np.fft.ifft(np.log(phi)).real
-    fold = np.zeros(m)
-    fold[0], fold[1:m // 2] = cep[0] / 2, cep[1:m // 2]
-    w = np.exp(np.fft.fft(fold))  # minimum phase, |W|^2 = Phi
-    x = np.exp(-1j * theta)
-    inner = x ** plant.delay
-    for z in plant.zeros[np.abs(plant.zeros) > 1 + 1e-9]:
-        inner = inner * (x - 1 / np.conj(z)) / (1 - x / z)  # |.| = 1 on the circle, zero at z
-    h = np.fft.ifft(w * np.conj(inner) / np.abs(inner) ** 2)
-    return float(np.sum(np.abs(h[m // 2:]) ** 2))
-
-
-# --------------------------------------------------------------------------- block structure
-
-class PlantFilter:
-    """``G_hat`` in the time domain: ring buffer for ``z^-delay`` and the rational part in sections.
-
-    :meth:`output` gives the next ``n <= delay`` outputs from past inputs; :meth:`push` records inputs.
-    """
-
-    def __init__(self, plant: Plant, max_chunk: int):
-        self.delay = plant.delay
-        self.ring = Ring(plant.delay + max_chunk)
-        self.sos = BlockStateSpace(*sos_state_space(plant.sos()), max_chunk)
-        self._one = np.ones(1)
-
-    def reset(self) -> None:
-        self.ring.reset()
-        self.sos.reset()
-
-    def output(self, n: int) -> np.ndarray:
-        return self.sos.step(self.ring.fir(self._one, self.delay, self.ring.count, n))
-
-    def push(self, v: np.ndarray) -> None:
-        self.ring.push(v)
-
-
-class InternalModel:
-    """``D = prod_k (1 - q_k z^-P_k)`` (13) as a cascade of ring buffers."""
-
-    def __init__(self, design: RepetitiveDesign, max_chunk: int):
-        self.stages = design.stages
-        self.rings = [Ring(s.delay + s.q.size // 2 + max_chunk) for s in self.stages]
-
-    def reset(self) -> None:
-        for r in self.rings:
-            r.reset()
-
-    def step(self, x: np.ndarray) -> np.ndarray:
-        n = len(x)
-        for s, ring in zip(self.stages, self.rings, strict=True):
-            start = ring.count
-            ring.push(x)
-            x = x - ring.fir(s.q, s.q_lag, start, n)
-        return x
-
-
-class RepetitiveFilter:
-    """``K_o = kappa_o G+^-1`` in its block structure, following the recursion (18).
-
-    ``kappa^(n) x = f_n x + kappa^(n-1) ((1 - G- f_n) x)``: stage ``n`` runs the loop
-    of ``R_n`` (Fig. 4) on its input, ``r = x + (1 - gamma G-* G-) q z^-P r``, outputs
-    ``f_n x = gamma G-* q z^-P r`` and passes ``(1 - G- f_n) x = D_n R_n x = r - q z^-P r``
-    on to stage ``n - 1``. Blocks of at most :attr:`max_chunk` samples.
-    """
-
-    def __init__(self, design: RepetitiveDesign, max_chunk: int | None = None):
-        self.stages = design.stages
-        limit = min(s.t_lag for s in self.stages)
-        self.max_chunk = limit if max_chunk is None else min(int(max_chunk), limit)
-        self.rings = [Ring(s.history + self.max_chunk) for s in self.stages]
-        self.g_plus_inv = BlockStateSpace(*sos_state_space(design.g_plus_inv), max_chunk or 1)
-
-    def reset(self) -> None:
-        self.g_plus_inv.reset()
-        for r in self.rings:
-            r.reset()
-
-    def step(self, w: np.ndarray) -> np.ndarray:
-        n = len(w)
-        if n > self.max_chunk:
-            raise ValueError(f"block of {n} samples, at most {self.max_chunk}")
-        x = self.g_plus_inv.step(w)
-        out = np.zeros(n)
-        for s, ring in zip(reversed(self.stages), reversed(self.rings), strict=True):
-            start = ring.count
-            r = x + ring.fir(s.t, s.t_lag, start, n)  # R_k loop, past r only
-            ring.push(r)
-            out += ring.fir(s.a, s.a_lag, start, n)  # f_k x, eq. (14)
-            x = r - ring.fir(s.q, s.q_lag, start, n)  # (1 - G- f_k) x, eq. (18)
-        return out

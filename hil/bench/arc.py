@@ -43,7 +43,8 @@ from hil.algorithms.arc import ArcCompensator, wiener_q
 from hil.algorithms.base import ZeroInjection
 from hil.algorithms.margins import MARGIN_FLOOR, loop_margins, margin_grid
 from hil.algorithms.registry import build
-from hil.algorithms.repetitive import minimum_variance_floor, plant_from_model
+from hil.algorithms.repetitive import plant_from_model
+from hil.algorithms.repetitive_analysis import minimum_variance_floor
 from hil.algorithms.stats import pes_stats
 from hil.core import ParameterError
 from hil.runtime.loop import LinkFault

@@ -16,7 +16,8 @@ import numpy as np
 import scipy.signal
 from matplotlib.figure import Figure  # no pyplot: no global backend, no screen
 
-from hil.algorithms.repetitive import RepetitiveDesign, output_sensitivity
+from hil.algorithms.repetitive import RepetitiveDesign
+from hil.algorithms.repetitive_analysis import output_sensitivity
 
 LABELS = {"one_period": "one period (120 Hz)", "two_period": "two periods (70, 120 Hz)",
           "three_period": "three periods (70, 120, 407 Hz)"}
