@@ -17,6 +17,8 @@ import logging
 import sys
 import warnings
 
+from hil.cli_checks import UsageError, check, check_ctl, check_numbers, check_router, zenoh_message
+
 
 def _print(result: dict, as_json: bool) -> int:
     if as_json:
@@ -229,233 +231,6 @@ def _bench_parsers(parser: argparse.ArgumentParser) -> None:
         b.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-class UsageError(Exception):
-    """Bad input to a command: printed as one line on stderr (the field, the value, what is allowed), exit 2."""
-
-    def __init__(self, field: str, value: object, allowed: str, why: str = ""):
-        self.field, self.value, self.allowed, self.why = field, value, allowed, why
-        shown = value if isinstance(value, str) else json.dumps(value, default=str)
-        super().__init__(f"{field} {shown!r}: {why + '; ' if why else ''}allowed: {allowed}")
-
-
-#: positive numbers, where given (``None`` is their default "not set")
-_POSITIVE = ("seconds", "revolutions", "iterations", "plants", "interval", "timeout", "lookahead", "drives",
-             "soak", "verify_revolutions", "averaging", "width")
-
-
-def _check_numbers(args: argparse.Namespace) -> None:
-    for name in _POSITIVE:
-        value = getattr(args, name, None)
-        if value is not None and not isinstance(value, bool) and isinstance(value, int | float) \
-                and not value > 0:  # also NaN
-            raise UsageError(f"--{name.replace('_', '-')}", str(value), "a number > 0")
-    if getattr(args, "baseline_revolutions", 0) is not None and getattr(args, "baseline_revolutions", 0) < 0:
-        raise UsageError("--baseline-revolutions", str(args.baseline_revolutions), "an integer >= 0")
-
-
-def _json_object(text: str, field: str = "--params") -> dict:
-    try:
-        value = json.loads(text)
-    except ValueError as exc:
-        raise UsageError(field, text, 'one JSON object, e.g. \'{"gamma": 0.8}\'', f"not JSON ({exc})") from None
-    if not isinstance(value, dict):
-        raise UsageError(field, text, 'one JSON object, e.g. \'{"gamma": 0.8}\'',
-                         f"a JSON {type(value).__name__}, not an object")
-    return value
-
-
-def _tcp_probe(host: str, port: int, timeout: float = 3.0) -> str | None:
-    """``None`` if something accepts TCP connections at ``host:port``, else why not."""
-    import socket
-
-    try:
-        with socket.create_connection((host, port), timeout=timeout):
-            return None
-    except ConnectionRefusedError:
-        return "connection refused (nothing listens there)"
-    except socket.gaierror as exc:
-        return f"unknown host ({exc.strerror})"
-    except TimeoutError:
-        return f"no answer within {timeout:g} s"
-    except OSError as exc:
-        return exc.strerror or str(exc)
-
-
-LINK_ALLOWED = "socketcand://HOST:PORT (e.g. the URL firmware-sim prints) or socketcan://CHANNEL"
-
-
-def _check_link(link: str | None) -> None:
-    """A malformed ``--link`` or a socketcand address where nothing listens, before anything is opened."""
-    from urllib.parse import urlparse
-
-    from hil.protocol.link import bus_config
-
-    if link is None:
-        try:
-            bus_config(None)
-        except ValueError:
-            raise UsageError("--link", "(none)", LINK_ALLOWED,
-                             "not given and no python-can configuration (CAN_INTERFACE) found") from None
-        return
-    url = urlparse(link)
-    if url.scheme not in ("socketcand", "socketcan"):
-        raise UsageError("--link", link, LINK_ALLOWED, f"unknown scheme {url.scheme!r}" if url.scheme else
-                         "no scheme")
-    if url.scheme == "socketcan":
-        if not (url.netloc or url.path.lstrip("/")):
-            raise UsageError("--link", link, LINK_ALLOWED, "no channel")
-        return
-    try:
-        port = url.port
-    except ValueError as exc:
-        raise UsageError("--link", link, LINK_ALLOWED, str(exc)) from None
-    if port is None:
-        raise UsageError("--link", link, LINK_ALLOWED, "no port")
-    why = _tcp_probe(url.hostname or "127.0.0.1", port)
-    if why is not None:
-        raise UsageError("--link", link, "the address of a running socketcand server (start the drive, e.g. "
-                         "firmware-sim --link socketcand://127.0.0.1:0, and pass the URL it prints)", why)
-
-
-def _zenoh_endpoints(endpoints) -> list[str]:
-    if isinstance(endpoints, dict):  # per-mode lists
-        return [e for v in endpoints.values() for e in (v if isinstance(v, list) else [v])]
-    return list(endpoints) if isinstance(endpoints, list) else []
-
-
-def _check_router(args: argparse.Namespace) -> None:
-    """A client session with no zenoh router reachable at any of its tcp endpoints: refused at once."""
-    import zenoh
-
-    from hil.telemetry.zenoh_config import config_from_args
-
-    if args.config is not None:
-        from pathlib import Path
-
-        if not Path(args.config).is_file():
-            raise UsageError("-c/--config", args.config, "a zenoh JSON5 configuration file", "no such file")
-    try:
-        config = config_from_args(args)
-    except zenoh.ZError as exc:
-        raise UsageError("-c/--config", args.config, "a valid zenoh JSON5 configuration",
-                         _zenoh_message(exc)) from None
-    except ValueError as exc:
-        raise UsageError("-m/--mode", args.mode, "peer | client | router", str(exc)) from None
-    if json.loads(config.get_json("mode")) != "client":
-        return
-    endpoints = _zenoh_endpoints(json.loads(config.get_json("connect/endpoints")))
-    reasons = []
-    for endpoint in endpoints:
-        proto, _, address = str(endpoint).partition("/")
-        address = address.split("#")[0]
-        host, _, port = address.rpartition(":")
-        if proto != "tcp" or not port.isdigit():
-            return  # not probed here: zenoh tells
-        why = _tcp_probe(host.strip("[]"), int(port))
-        if why is None:
-            return
-        reasons.append(f"{endpoint}: {why}")
-    if endpoints:
-        raise UsageError("-e/--connect", ",".join(map(str, endpoints)),
-                         "the endpoint of a running zenoh router (start one: hil router -l ENDPOINT; hil demo "
-                         "starts one on tcp/127.0.0.1:7447)", "no zenoh router reachable (" + "; ".join(reasons) + ")")
-
-
-def _check_listen(args: argparse.Namespace) -> None:
-    """``hil router``: its config file and credentials exist and its tcp endpoints can be listened on."""
-    import socket
-    from pathlib import Path
-
-    import zenoh
-
-    from hil.telemetry.zenoh_config import config_from_args
-
-    for option, path in (("-c/--config", args.config), ("--credentials", args.credentials)):
-        if path is not None and not Path(path).is_file():
-            raise UsageError(option, path, "an existing file", "no such file")
-    try:
-        config = config_from_args(args)
-    except zenoh.ZError as exc:
-        raise UsageError("-c/--config", args.config, "a valid zenoh JSON5 configuration",
-                         _zenoh_message(exc)) from None
-    for endpoint in _zenoh_endpoints(json.loads(config.get_json("listen/endpoints"))):
-        proto, _, address = str(endpoint).partition("/")
-        host, _, port = address.split("#")[0].rpartition(":")
-        if proto != "tcp" or not port.isdigit():
-            continue
-        with socket.socket(socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET) as sock:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as zenoh binds
-            try:
-                sock.bind((host.strip("[]"), int(port)))
-            except OSError as exc:
-                raise UsageError("-l/--listen", endpoint, "a free local endpoint, e.g. tcp/127.0.0.1:7448",
-                                 exc.strerror or str(exc)) from None
-
-
-def _zenoh_message(exc: BaseException) -> str:
-    """A zenoh error without its Rust source location."""
-    text = str(exc).strip()
-    return text.split("  at ")[0].split(" at /")[0].strip()
-
-
-def _check_run(args: argparse.Namespace) -> None:
-    params = _json_object(args.params)
-    if params and args.method is None:
-        from hil.algorithms import registry
-
-        raise UsageError("--params", args.params, f"only with --method {' | '.join(registry.methods())}",
-                         "given without --method (nothing would use it)")
-    if "method" in params and args.method is not None and params["method"] != args.method:
-        raise UsageError("--params", args.params, f"no \"method\" other than --method {args.method}",
-                         "names another method")
-    if args.model is not None:
-        from pathlib import Path
-
-        if not Path(args.model).is_file():
-            raise UsageError("--model", args.model, "a drive model file written by hil commission --out",
-                             "no such file")
-    _check_link(args.link)
-    _check_router(args)
-
-
-def _check_ctl(args: argparse.Namespace) -> None:
-    """``hil ctl``'s parameters, checked before any session is opened (as ``ctl_main`` does after)."""
-    from hil.commands.client import parse_assignments
-    from hil.commands.protocol import CommandError, parse_command
-
-    params = _json_object(args.params) if args.params else {}
-    try:
-        params.update(parse_assignments(args.assignments))
-        parse_command(args.verb, json.dumps(params), methods=None)
-    except CommandError as exc:
-        raise UsageError(exc.field, " ".join(args.assignments) or args.params or "", exc.allowed,
-                         exc.message) from None
-
-
-def _check(args: argparse.Namespace) -> None:
-    """Validate what the command was given before it opens anything; raises :class:`UsageError`."""
-    _check_numbers(args)
-    cmd = args.cmd if args.cmd != "bench" else f"bench {args.bench}"
-    if cmd == "run":
-        _check_run(args)
-    elif cmd == "commission":
-        _json_object(args.params)
-        _check_link(args.link)
-    elif cmd == "monitor":
-        _check_router(args)
-    elif cmd == "router":
-        _check_listen(args)
-    elif cmd == "report":
-        from pathlib import Path
-
-        if not Path(args.run).is_dir():
-            raise UsageError("RUN", args.run, "a run directory recorded by hil run --record-dir", "no such directory")
-    elif (cmd == "demo" or cmd.startswith("bench")) and getattr(args, "preset", None) is not None:
-        from hil.bench.harness import check_preset  # the emulated drive's presets: the benches' business
-
-        check_preset(args.preset)
-
-
 def _prog(argv: list[str]) -> str:
     words = [a for a in argv[:2] if not a.startswith("-")]
     return "hil " + " ".join(words[:2] if words[:1] == ["bench"] else words[:1]) if words else "hil"
@@ -490,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{prog}: {exc}", file=sys.stderr)
             return 2
         if isinstance(exc, zenoh.ZError):
-            print(f"{prog}: zenoh: {_zenoh_message(exc)}", file=sys.stderr)
+            print(f"{prog}: zenoh: {zenoh_message(exc)}", file=sys.stderr)
             return 2 if "connect" in str(exc).lower() else 1
         where = _link_error(exc)
         if where is not None:
@@ -538,12 +313,12 @@ def _main(argv: list[str]) -> int:
         from hil.telemetry.zenoh_config import cli_args
 
         args = cli_args(argv[1:], "hil ctl", add_ctl_args)
-        _check_numbers(args)
-        _check_ctl(args)
-        _check_router(args)
+        check_numbers(args)
+        check_ctl(args)
+        check_router(args)
         return ctl_main(args)
     args = _parser(argv[0] if argv else None).parse_args(argv)
-    _check(args)
+    check(args)
     return args.func(args)
 
 
