@@ -107,20 +107,15 @@ def test_fast_batch_path_matches_cantools(name):
     counts = np.random.default_rng(len(name)).integers(-2047, 2048, size=(40, batch))
     counts[0] = 2047
     counts[1] = -2047
-    packed = codec.pack_batches(counts, first_seq=13, fd=fd, channel=channel)
     for i, row in enumerate(counts):
         seq = (13 + i) % 16
         signals = {"seq": seq} | {f"{prefix}_{k}": int(v) for k, v in enumerate(row)}
         reference = message.encode(signals)
         frame = PesBatch(seq, row) if channel is None else InjectionBatch(channel, seq, row)
         assert encode(frame, fd) == (message.frame_id, reference)
-        assert packed[i] == reference
         assert decode(message.frame_id, reference) == frame
-        assert message.decode(packed[i]) == signals
-    seq, unpacked = codec.unpack_batches(packed, fd)
-    np.testing.assert_array_equal(seq, (13 + np.arange(40)) % 16)
-    np.testing.assert_array_equal(unpacked, counts)
-    assert unpacked.dtype == np.int16
+        assert message.decode(encode(frame, fd)[1]) == signals
+        assert decode(message.frame_id, reference).counts.dtype == np.int16
 
 
 def test_decoded_fields_and_types():
@@ -221,21 +216,6 @@ def test_fd_flag_selects_the_batch_layout():
         encode(PesBatch(0, np.zeros(5, int)), fd=True)
     assert encode(PesBatch(0, np.zeros(40, int)), fd=True)[0] == 0x102
     assert encode(DriveSync(1, 2), fd=True) == encode(DriveSync(1, 2))
-
-
-def test_pack_and_unpack_errors():
-    with pytest.raises(ParameterError):
-        codec.pack_batches(np.zeros((3, 5)))
-    with pytest.raises(ParameterError):
-        codec.pack_batches(np.full((3, 5), -2048))
-    with pytest.raises(FrameError) as err:
-        codec.unpack_batches([b"\0" * 8, b"\0" * 7])
-    assert err.value.reason == "length" and "frame 1" in str(err.value)
-    with pytest.raises(FrameError) as err:
-        codec.unpack_batches([b"\0" * 8, bytes.fromhex("0080000000000000")])
-    assert err.value.reason == "value" and "frame 1" in str(err.value)
-    seq, counts = codec.unpack_batches([])
-    assert seq.shape == (0,) and counts.shape == (0, 5)
 
 
 def test_quantise_rounds_clips_and_counts():

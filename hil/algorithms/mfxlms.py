@@ -1,3 +1,4 @@
+# Over 500 lines: one compensator (MfxLmsCompensator is ~500 of them: staging, step size, tables, persistence).
 """MFX-LMS adaptive repetitive control (Shahsavari, Keikha, Zhang, Horowitz, DSCC 2014), on Channel.DAC.
 
 The plug-in injects ``u_A = theta^T phi_k`` (5), ``phi_k`` the sin/cos of the selected rotation

@@ -1,10 +1,10 @@
+# Over 500 lines: one codec for every message of drive.dbc; the frames share their checks and layouts.
 """Codec of the drive <-> compensator CAN protocol; ``drive.dbc`` is its reference.
 
 Little-endian signals, 11-bit ids; samples are 12-bit signed counts in ``[-2047, 2047]``, scaled by
 what the drive states in DRIVE_INFO. PES and injection batches (5 samples classic, 40 FD) are the
-hot path: their bit layout is read from the DBC once and packed with integer shifts (one frame) or
-numpy bit matrices (many frames, :func:`pack_batches` / :func:`unpack_batches`); every other message
-goes through cantools. :func:`decode` raises only :class:`FrameError`, whatever the bytes.
+hot path: their bit layout is read from the DBC once and packed with integer shifts; every other
+message goes through cantools. :func:`decode` raises only :class:`FrameError`, whatever the bytes.
 
 The message table and the timing of each message: ``docs/protocol.md``.
 """
@@ -308,11 +308,6 @@ class _BatchLayout:
     def batch(self) -> int:
         return len(self.starts)
 
-    def bit_index(self) -> tuple[np.ndarray, np.ndarray]:
-        """Payload bit positions (LSB first) of seq, shape (seq_bits,), and of the samples, (B, bits)."""
-        return (self.seq_start + np.arange(self.seq_bits),
-                np.asarray(self.starts)[:, None] + np.arange(self.bits))
-
     def check(self, seq: int, counts: Any) -> list[int]:
         """Validated counts as Python ints (encode side: raises ParameterError)."""
         arr = np.asarray(counts)
@@ -457,62 +452,6 @@ def decode(arbitration_id: int, data: bytes) -> Frame:
 
 
 # ----------------------------------------------------------------------------------- vectorised batches
-
-
-def _stream_layout(fd: bool, channel: Channel | None) -> _BatchLayout:
-    if channel is not None and channel not in _STREAM:
-        raise ParameterError("channel", channel, "None (PES), Channel.DAC or Channel.REF")
-    return _LAYOUT[bool(fd), "PES" if channel is None else _STREAM[channel]]
-
-
-def pack_batches(counts_2d: np.ndarray, first_seq: int = 0, fd: bool = False,
-                 channel: Channel | None = None) -> list[bytes]:
-    """Payloads of ``len(counts_2d)`` consecutive batches, vectorised.
-
-    Parameters
-    ----------
-    counts_2d : integer array (n, B) of counts in [-2047, 2047]
-    first_seq : seq of the first batch (0..15); batch i gets ``(first_seq + i) % 16``
-    fd : FD layout (B = 40) instead of classic (B = 5)
-    channel : None for PES batches, else the injection channel (same bit layout)
-    """
-    lay = _stream_layout(fd, channel)
-    c = np.asarray(counts_2d)
-    if c.ndim != 2 or c.shape[1] != lay.batch or c.dtype.kind not in "iu":
-        raise ParameterError("counts_2d", f"{c.dtype} array of shape {c.shape}",
-                             f"integer array (n, {lay.batch})")
-    if c.size and (c.min() < lay.lo or c.max() > lay.hi):
-        raise ParameterError("counts_2d", (int(c.min()), int(c.max())), f"[{lay.lo}, {lay.hi}]")
-    if not isinstance(first_seq, int | np.integer) or not 0 <= first_seq < SEQ_MODULO:
-        raise ParameterError("first_seq", first_seq, f"integer in [0, {SEQ_MODULO - 1}]")
-    n = len(c)
-    seq_idx, sample_idx = lay.bit_index()
-    seq = (first_seq + np.arange(n)) % SEQ_MODULO
-    bits = np.zeros((n, 8 * lay.length), dtype=np.uint8)
-    bits[:, seq_idx] = (seq[:, None] >> np.arange(lay.seq_bits)) & 1
-    bits[:, sample_idx] = (c.astype(np.int64)[:, :, None] >> np.arange(lay.bits)) & 1  # two's complement
-    raw = np.packbits(bits, axis=1, bitorder="little").tobytes()
-    return [raw[i:i + lay.length] for i in range(0, len(raw), lay.length)]
-
-
-def unpack_batches(frames: list[bytes], fd: bool = False,
-                   channel: Channel | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse of :func:`pack_batches`: ``(seq (n,), counts (n, B) int16)``; raises FrameError."""
-    lay = _stream_layout(fd, channel)
-    bad = [i for i, f in enumerate(frames) if len(f) != lay.length]
-    if bad:
-        raise FrameError("length", f"{lay.name} frames need {lay.length} bytes; frame {bad[0]} has "
-                                   f"{len(frames[bad[0]])}")
-    arr = np.frombuffer(b"".join(frames), dtype=np.uint8).reshape(len(frames), lay.length)
-    bits = np.unpackbits(arr, axis=1, bitorder="little").astype(np.int64)
-    seq_idx, sample_idx = lay.bit_index()
-    seq = bits[:, seq_idx] @ (1 << np.arange(lay.seq_bits))
-    raw = bits[:, sample_idx] @ (1 << np.arange(lay.bits))
-    counts = raw - ((raw >> (lay.bits - 1)) << lay.bits)  # sign extension
-    if counts.size and counts.min() < lay.lo:
-        i = int(np.argmin(counts.min(axis=1)))
-        raise FrameError("value", f"{lay.name}: frame {i} holds the reserved count {counts.min()}")
-    return seq, counts.astype(np.int16)
 
 
 # -------------------------------------------------------------------------------------- quantisation

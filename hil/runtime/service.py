@@ -1,3 +1,4 @@
+# Over 500 lines: the state machine; its transitions, guards and reconnection share the loop and the saved state.
 """The compensator service: state machine, bumpless transitions, telemetry, commands, safety.
 
 States: ``idle`` -> ``identifying`` -> ``learning`` / ``adapting`` -> ``holding`` (frozen)
