@@ -87,3 +87,22 @@ def test_validation(make, field):
     with pytest.raises(ParameterError) as err:
         make()
     assert err.value.field == field
+
+
+def test_compiled_inverse_qr_rls_equals_the_numpy_reference():
+    """The numba row loop against the numpy reference: blocks of 1-8 rows, a step scale, after a restore."""
+    rng = np.random.default_rng(7)
+    n = 65
+    ref, fast = (InverseQrRls(n, 0.9999, 10.0, core=c) for c in ("numpy", "compiled"))
+    for k in range(300):
+        rows = int(rng.integers(1, 9))
+        x, e = rng.standard_normal((rows, n)), rng.standard_normal(rows)
+        scale = 0.7 if k % 3 else 1.0
+        np.testing.assert_allclose(fast.update(x, e, scale), ref.update(x, e, scale), rtol=1e-9, atol=1e-12)
+        if k == 150:  # a restored state goes on identically
+            fast = InverseQrRls(n, 0.9999, 10.0, core="compiled")
+            fast.set_state(ref.state())
+    np.testing.assert_allclose(fast.sqrt_p, ref.sqrt_p, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(fast.weights, ref.weights, rtol=1e-9, atol=1e-12)
+    with pytest.raises(ParameterError, match="core"):
+        InverseQrRls(n, core="fortran")

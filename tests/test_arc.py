@@ -513,3 +513,23 @@ def test_auto_design_narrows_the_rotation_q_when_lower_gains_are_not_enough():
     assert abs(loop_margins(comp.design, exact).phase_deg) == pytest.approx(31.30, abs=0.02)
     with pytest.raises(ParameterError, match="tried 8 ways"):
         registry.build("arc", info, info.sectors, {"margin_floor": [1.48, 31.5]}, truth)
+
+
+def test_compiled_core_equals_the_numpy_reference(model, info, short):
+    """The compensator with the compiled inverse QR-RLS against the numpy one: the same injections to rounding
+    (unrounded output: the wire's rounding could turn a 1e-15 difference into one step)."""
+    rng = np.random.default_rng(11)
+    pes = 0.02 * rng.standard_normal(4000)
+    comps = [ArcCompensator(info, 5, short, periods=PERIODS, adapt="qrrls", n_q=64, shaping=None, core=c)
+             for c in ("numpy", "compiled")]
+    outs = []
+    for comp in comps:
+        comp.prime(0)
+        outs.append(np.concatenate([comp.process(i, pes[i:i + 40]).values for i in range(0, pes.size, 40)]))
+    peak = np.max(np.abs(outs[0]))
+    assert peak > 1e-4  # Q adapted: the comparison is not of zeros
+    # the row updates agree to rounding (test_adaptive_filters); the regressor G_hat D w_hat is so coloured
+    # that the weights' poorly excited directions carry those differences on: measured 2.9e-9 of the peak
+    # (output) and 2.7e-10 (theta)
+    assert np.max(np.abs(outs[1] - outs[0])) < 1e-8 * peak
+    assert np.max(np.abs(comps[1].theta - comps[0].theta)) < 1e-8 * np.max(np.abs(comps[0].theta))

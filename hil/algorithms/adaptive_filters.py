@@ -14,9 +14,12 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from typing import Any
 
+import numba
 import numpy as np
 
 from hil.core import ParameterError
+
+CORES = ("compiled", "numpy")
 
 
 def _positive(field: str, value: float) -> float:
@@ -151,11 +154,31 @@ class InverseQrRls(_SequentialRls):
     cumulative sums ``S_j = sum_{m >= j} a_m b_m`` of the columns ``b`` of
     ``g^{-1/2} L``, the new columns are
     ``T_{j+1}/T_j b_j - a_j/(T_j T_{j+1}) S_{j+1}`` and the gain is ``S_0 / T_0^2``.
+
+    ``core``: ``"compiled"`` (:func:`_qrrls_rows`, numba: every row of a block in one call) or
+    ``"numpy"`` (the reference it is tested against, equal to rounding).
     """
 
-    def __init__(self, n: int, forgetting: float = 1.0, delta: float = 100.0):
+    def __init__(self, n: int, forgetting: float = 1.0, delta: float = 100.0, core: str = "compiled"):
         super().__init__(n, forgetting, delta)
+        if core not in CORES:
+            raise ParameterError("core", core, " | ".join(CORES))
+        self.core = core
         self.sqrt_p = np.eye(self.weights.size) * np.sqrt(self.delta)
+        if core == "compiled":  # compile (or load from numba's cache) now, not on the first PES block
+            _qrrls_rows(self.sqrt_p.copy(), self.forgetting, np.zeros((1, n)), np.zeros(1), 1.0, np.zeros(n))
+
+    def update(self, regressor, error, step_size=None):
+        if self.core == "numpy":
+            return super().update(regressor, error, step_size)
+        x = np.ascontiguousarray(np.atleast_2d(np.asarray(regressor, dtype=float)))
+        e = np.ascontiguousarray(np.atleast_1d(np.asarray(error, dtype=float)))
+        if x.shape[0] != e.shape[0]:
+            raise ParameterError("error", f"{e.shape[0]} values", f"one per regressor row ({x.shape[0]})")
+        dw = np.zeros_like(self.weights)
+        _qrrls_rows(self.sqrt_p, self.forgetting, x, e, 1.0 if step_size is None else float(step_size), dw)
+        self.weights += dw
+        return dw
 
     @property
     def p(self) -> np.ndarray:
@@ -176,3 +199,39 @@ class InverseQrRls(_SequentialRls):
     def set_state(self, state):
         super().set_state(state)
         self.sqrt_p = np.asarray(state["sqrt_p"], dtype=float)
+
+
+@numba.njit(cache=True)
+def _qrrls_rows(sqrt_p: np.ndarray, forgetting: float, x: np.ndarray, e: np.ndarray, scale: float,
+                dw: np.ndarray) -> None:
+    """:meth:`InverseQrRls._gain` and the row loop of the update, row after row: ``sqrt_p`` and ``dw`` in place.
+
+    The same operations in the same order as the numpy reference (the reverse cumulative sums run from
+    the last column down, the dot products through BLAS as numpy's), so the two agree to rounding.
+    """
+    n = sqrt_p.shape[0]
+    root = np.sqrt(forgetting)
+    b = np.empty((n, n))
+    a = np.empty(n)
+    t = np.empty(n + 1)
+    gain = np.empty(n)
+    for r in range(x.shape[0]):
+        for i in range(n):
+            for j in range(n):
+                b[i, j] = sqrt_p[i, j] / root
+        a[:] = np.dot(x[r], b)  # BLAS, as numpy's ``x @ b``
+        c = 0.0
+        t[n] = 1.0
+        for j in range(n - 1, -1, -1):
+            c += a[j] * a[j]
+            t[j] = np.sqrt(1.0 + c)
+        for i in range(n):
+            s_next = 0.0
+            for j in range(n - 1, -1, -1):
+                s_j = s_next + b[i, j] * a[j]
+                sqrt_p[i, j] = b[i, j] * (t[j + 1] / t[j]) - s_next * (a[j] / (t[j] * t[j + 1]))
+                s_next = s_j
+            gain[i] = s_next / t[0] ** 2
+        prior = np.dot(dw, x[r])
+        for i in range(n):
+            dw[i] += scale * gain[i] * (e[r] - prior)

@@ -139,6 +139,7 @@ class ArcCompensator(Compensator):
         first, :func:`~.margins.uncertainty_corners`), or None: no margin check or guard
     margin_floor : ``(gain margin dB, phase margin deg)`` the loop must exceed on every model
     margin_check_revolutions : revolutions between admissions of the adapted ``Q`` (integer >= 1)
+    core : the inverse QR-RLS's row loop, ``"compiled"`` (numba) or ``"numpy"`` (the reference)
     """
 
     channel = Channel.DAC
@@ -152,7 +153,8 @@ class ArcCompensator(Compensator):
                  q_bound: float | None = None, model_error: float = 0.2, margin_weight: float = 0.15,
                  margin_band_hz: tuple[float, float] | None = None, saturation_backoff: float = 0.5,
                  fit_order: int = 10, margin_models: Sequence[Any] | None = None,
-                 margin_floor: Sequence[float] = MARGIN_FLOOR, margin_check_revolutions: int = 16):
+                 margin_floor: Sequence[float] = MARGIN_FLOOR, margin_check_revolutions: int = 16,
+                 core: str = "compiled"):
         super().__init__(info, lookahead)
         plant = _plant_of(plant, self.lookahead, fit_order)
         if plant.lookahead != self.lookahead:
@@ -201,7 +203,7 @@ class ArcCompensator(Compensator):
                 raise ParameterError("step_size", step_size, "(0, 2) for normalised LMS")
             self.filter: Nlms | InverseQrRls | None = Nlms(taps, mu)
         elif adapt == "qrrls":
-            self.filter = InverseQrRls(taps, forgetting, delta)
+            self.filter = InverseQrRls(taps, forgetting, delta, core)
             self._rls_scale = 1.0 if step_size is None else float(step_size)
             if not 0 < self._rls_scale <= 1:
                 raise ParameterError("step_size", step_size, "(0, 1] for inverse QR-RLS")

@@ -162,6 +162,33 @@ def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_p
             "compensator": comp}
 
 
+def compute_cost(preset: str = "perez2008", lookahead: int = 5, samples: int = 6000, block: int = 40,
+                 repeats: int = 3) -> dict:
+    """CPU time per PES sample of ``ArcCompensator.process`` (three periods, N_Q = 64, inverse QR-RLS, the
+    margin guard off), compiled core and numpy reference side by side, best of ``repeats``, on random PES in
+    blocks of ``block`` (``time.process_time``: other jobs on the machine do not count)."""
+    p = load_preset(preset)
+    info = EmulatedDrive(p).info
+    plant = plant_from_model(DriveModel.from_preset(p), lookahead)
+    pes = 0.02 * np.random.default_rng(0).standard_normal(samples + block)
+    out = {}
+    for core in ("compiled", "numpy"):
+        best = np.inf
+        for _ in range(repeats):
+            comp = ArcCompensator(info, lookahead, plant, periods=PERIODS["three_period"], adapt="qrrls", n_q=64,
+                                  core=core)
+            comp.prime(0)
+            comp.process(0, pes[:block])
+            t0 = time.process_time()
+            for i in range(block, samples, block):
+                comp.process(i, pes[i:i + block])
+            best = min(best, (time.process_time() - t0) / (samples - block))
+        out["compute_us_per_sample" + ("" if core == "compiled" else "_numpy")] = round(best * 1e6, 1)
+    out["compute_ratio_numpy_over_compiled"] = round(out["compute_us_per_sample_numpy"]
+                                                     / out["compute_us_per_sample"], 2)
+    return out
+
+
 def bench_arc(preset: str = "perez2008", seconds: float = 10.0, lookahead: int = 5, seed: int = 1,
               rows: tuple[str, ...] = (), locations: int = 0, tail_revolutions: int = 600,
               plot: str | None = None, realtime_seconds: float = 20.0, realtime_lookahead: int = 80,
@@ -241,6 +268,9 @@ def bench_arc(preset: str = "perez2008", seconds: float = 10.0, lookahead: int =
         result["oracle_final_pes_3sigma_pct"] = result["oracle"]["final_pes_3sigma_pct"]
         if "final_pes_3sigma_pct" in result:  # same drive, seed and revolutions: directly comparable
             result.update(oracle_comparison(result["final_pes_3sigma_pct"], result["oracle_final_pes_3sigma_pct"]))
+    result.update(compute_cost(preset, lookahead))
+    _progress(f"compute: {result['compute_us_per_sample']} us per sample, numpy reference "
+              f"{result['compute_us_per_sample_numpy']} us")
     if not rows and not locations and not realtime_seconds:
         return result
     designs = {col: arc(periods)(info, lookahead).design for col, periods in PERIODS.items()}
