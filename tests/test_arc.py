@@ -533,3 +533,29 @@ def test_compiled_core_equals_the_numpy_reference(model, info, short):
     # (output) and 2.7e-10 (theta)
     assert np.max(np.abs(outs[1] - outs[0])) < 1e-8 * peak
     assert np.max(np.abs(comps[1].theta - comps[0].theta)) < 1e-8 * np.max(np.abs(comps[0].theta))
+
+
+def _shaped_reference(v, dither, c, past, lsb, top):
+    """The test's oracle: ShapedQuantiser's recursion written out in plain Python."""
+    out = []
+    for x, d in zip(v, dither, strict=True):
+        u = x
+        for ci, ei in zip(c, past, strict=True):
+            u += ci * ei
+        y = min(top, max(-top, lsb * round(u / lsb + d)))
+        past.insert(0, min(2 * lsb, max(-2 * lsb, y - u)))
+        past.pop()
+        out.append(y)
+    return out
+
+
+def test_shaped_quantiser_equals_its_recursion_exactly():
+    rng = np.random.default_rng(1)
+    for order in (1, 3, 5):
+        c = np.concatenate([[1.0], 0.5 * rng.standard_normal(order)])
+        quantiser, past, dither = ShapedQuantiser(1e-3, c, 0.05, seed=3), [0.0] * order, np.random.default_rng(3)
+        for _ in range(40):
+            v = 0.01 * rng.standard_normal(int(rng.integers(1, 60)))
+            expected = _shaped_reference(v.tolist(), (dither.random(v.size) - 0.5).tolist(), c[1:].tolist(), past,
+                                         1e-3, np.floor(0.05 / 1e-3) * 1e-3)
+            assert quantiser.step(v).tolist() == expected  # bit for bit

@@ -13,6 +13,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import control
+import numba
 import numpy as np
 import scipy.linalg
 
@@ -178,27 +179,36 @@ class ShapedQuantiser:
             raise ParameterError("dac_lsb", lsb, "> 0 (finite)")
         self.lsb, self.seed = float(lsb), int(seed)
         self.top = np.floor(limit / lsb) * lsb
-        self.c = [float(x) for x in np.asarray(shaping, dtype=float)[1:]]
+        self.c = np.ascontiguousarray(np.asarray(shaping, dtype=float)[1:])
         self.reset()
 
     def reset(self) -> None:
-        self.past = [0.0] * len(self.c)  # e_{k-1}, ..., e_{k-n}
+        self.past = np.zeros(len(self.c))  # e_{k-1}, ..., e_{k-n}
         self.rng = np.random.default_rng(self.seed)
 
     def step(self, v: np.ndarray) -> np.ndarray:
-        lsb, top, c, past = self.lsb, self.top, self.c, self.past
-        if not c:
-            return np.clip(lsb * np.round(v / lsb), -top, top)
-        bound = 2 * lsb
-        out = []
-        for x, d in zip(v.tolist(), (self.rng.random(len(v)) - 0.5).tolist(), strict=True):
-            u = x
-            for ci, ei in zip(c, past, strict=True):
-                u += ci * ei
-            y = min(top, max(-top, lsb * round(u / lsb + d)))
-            past.insert(0, min(bound, max(-bound, y - u)))  # bounded even when clipped
-            past.pop()
-            out.append(y)
-        return np.array(out)
+        v = np.asarray(v, dtype=float)
+        if not self.c.size:
+            return np.clip(self.lsb * np.round(v / self.lsb), -self.top, self.top)
+        out = np.empty(v.size)
+        _shaped_rounding(v, self.rng.random(v.size) - 0.5, self.c, self.past, self.lsb, self.top, out)
+        return out
+
+
+@numba.njit(cache=True)
+def _shaped_rounding(v: np.ndarray, dither: np.ndarray, c: np.ndarray, past: np.ndarray, lsb: float, top: float,
+                     out: np.ndarray) -> None:
+    """:class:`ShapedQuantiser`'s recursion, sample by sample (``past`` carried in place)."""
+    n = c.size
+    bound = 2 * lsb
+    for k in range(v.size):
+        u = v[k]
+        for i in range(n):
+            u += c[i] * past[i]
+        y = min(top, max(-top, lsb * np.rint(u / lsb + dither[k])))
+        for i in range(n - 1, 0, -1):
+            past[i] = past[i - 1]
+        past[0] = min(bound, max(-bound, y - u))  # bounded even when clipped
+        out[k] = y
 
 
