@@ -559,3 +559,11 @@ def test_shaped_quantiser_equals_its_recursion_exactly():
             expected = _shaped_reference(v.tolist(), (dither.random(v.size) - 0.5).tolist(), c[1:].tolist(), past,
                                          1e-3, np.floor(0.05 / 1e-3) * 1e-3)
             assert quantiser.step(v).tolist() == expected  # bit for bit
+
+
+@pytest.mark.parametrize("field, value", [("margin_floor", [1, 2, 3]), ("margin_floor", "x"),
+                                          ("margin_floor", [1.48, float("nan")]), ("margin_check_revolutions", 0),
+                                          ("core", "fortran")])
+def test_bad_margin_and_core_parameters_are_refused_naming_the_field(model, info, short, field, value):
+    with pytest.raises(ParameterError, match=field):
+        ArcCompensator(info, 5, short, periods=PERIODS, adapt="qrrls", margin_models=[model], **{field: value})

@@ -28,7 +28,7 @@ from hil.model.response import FrequencyResponse
 from .adaptive_filters import InverseQrRls, Nlms
 from .base import Compensator, Injection
 from .dsp import Ring, ShapedQuantiser, noise_shaping_filter
-from .margins import MARGIN_FLOOR, LoopFamily, MarginGuard
+from .margins import MARGIN_FLOOR, LoopFamily, MarginGuard, checked_floor
 from .repetitive import (
     Plant,
     RepetitiveDesign,
@@ -177,7 +177,7 @@ class ArcCompensator(Compensator):
         self._revolution_samples = 0
         self._since_check = 0
         self._design_within_margins(plant, periods, gammas, q, cancel_radius, learning_gain, weights,
-                                    margin_models, tuple(margin_floor))
+                                    margin_models, checked_floor(margin_floor))
         if rows_per_update is not None and (int(rows_per_update) != rows_per_update or rows_per_update < 1):
             raise ParameterError("rows_per_update", rows_per_update, "None or an integer >= 1")
         self.rows_per_update = None if rows_per_update is None else int(rows_per_update)

@@ -156,6 +156,17 @@ class LoopFamily:
         return [self.model_margins(i, v) for i in range(self.size)]
 
 
+def checked_floor(floor: Any) -> tuple[float, float]:
+    """``(gain margin dB, phase margin deg)``, both finite and >= 0, or :class:`ParameterError`."""
+    try:
+        values = tuple(float(x) for x in floor)
+    except (TypeError, ValueError):
+        values = ()
+    if len(values) != 2 or not all(np.isfinite(x) and x >= 0 for x in values):
+        raise ParameterError("margin_floor", floor, "[gain margin dB >= 0, phase margin deg >= 0]")
+    return values
+
+
 def meets(m: Margins, floor: tuple[float, float]) -> bool:
     return abs(m.gain_db) > floor[0] and abs(m.phase_deg) > floor[1]
 
@@ -216,9 +227,7 @@ class MarginGuard:
     """
 
     def __init__(self, family: LoopFamily, floor: tuple[float, float] = MARGIN_FLOOR):
-        floor = tuple(float(x) for x in floor)
-        if len(floor) != 2 or not all(np.isfinite(x) and x >= 0 for x in floor):
-            raise ParameterError("margin_floor", floor, "[gain margin dB >= 0, phase margin deg >= 0]")
+        floor = checked_floor(floor)
         self.family, self.floor = family, floor
         at_zero = family.margins()
         self.margins = self.design_margins = summary(at_zero)
