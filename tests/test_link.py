@@ -81,6 +81,10 @@ def test_out_of_range_injection_never_reaches_the_drive_and_is_counted():
             _run(loop, _Square(loop.info, loop.lookahead), 20 * 120)
     assert loop.counters.clamped > 0  # the compensator's safety limits cut it
     assert loop.counters.drive_status.get("drive_clamped", 0) == 0  # the drive never saw it
+    # the loop's time split: every PES sample handed to the method is counted, its compute and send timed
+    counters = loop.counters.to_dict()
+    assert loop.counters.computed_samples >= 20 * 120 - loop.lookahead
+    assert counters["compute_us_per_sample"] > 0 and counters["send_us_per_sample"] > 0
 
 
 @pytest.mark.slow

@@ -35,7 +35,6 @@ from hil.protocol.busload import choose_layout
 from hil.protocol.link import Link
 from hil.protocol.reassembly import REORDER_DEPTH, Reassembler
 
-from .clock import Clock, MonotonicClock
 from .priority import tune_interpreter
 from .safety import Ramp, SafetyLimits
 
@@ -68,6 +67,9 @@ class LoopCounters:
     sent_batches: int = 0
     clamped: int = 0  # samples limited by the safety limits
     late: int = 0  # batches whose answer left later than the slack allows (our estimate)
+    compute_s: float = 0.0  # wall time in the method's process() (the algorithm)
+    send_s: float = 0.0  # wall time from its answer to the frames sent (ramp, limits, rounding, framing, send)
+    computed_samples: int = 0  # PES samples those blocks held
     drive_status: dict = field(default_factory=dict)  # last DRIVE_STATUS, as numbers
 
     def to_dict(self) -> dict:
@@ -76,7 +78,10 @@ class LoopCounters:
                 "drive_rejected_revolutions": self.drive_rejected_revolutions,
                 "drive_saturated_revolutions": self.drive_saturated_revolutions,
                 "sent_batches": self.sent_batches,
-                "clamped": self.clamped, "late": self.late, **self.drive_status}
+                "clamped": self.clamped, "late": self.late,
+                "compute_us_per_sample": round(1e6 * self.compute_s / max(self.computed_samples, 1), 2),
+                "send_us_per_sample": round(1e6 * self.send_s / max(self.computed_samples, 1), 2),
+                **self.drive_status}
 
 
 def request_info(link: Link, timeout: float = 3.0) -> tuple[DriveInfo, int]:
@@ -105,7 +110,7 @@ class CompensatorLoop:
     """Runs one compensator against one drive over a :class:`Link`."""
 
     def __init__(self, link: Link, lookahead: int | None = None, limits: SafetyLimits | None = None,
-                 clock: Clock | None = None, timeout_s: float = 2.0, info_timeout: float = 3.0):
+                 timeout_s: float = 2.0, info_timeout: float = 3.0):
         tune_interpreter()
         self.link = link
         self.info, self.batch = request_info(link, info_timeout)
@@ -114,7 +119,6 @@ class CompensatorLoop:
         la = n if lookahead is None else int(lookahead)
         self.lookahead = max(b, -(-la // b) * b)  # a whole number of batches, at least one
         self.limits = limits
-        self.clock = clock or MonotonicClock()
         self.timeout_s = timeout_s
         #: a PES arrival gap longer than this is a stall: four batch periods, at least 2 ms (the p99
         #: scheduling jitter of these hosts is ~1 ms)
@@ -318,8 +322,6 @@ class CompensatorLoop:
                 self.counters.pes_stalls += 1
             for k, pes in blocks:  # contiguous PES handled as one block: one compensator call
                 last_pes = now
-                if hasattr(self.clock, "advance_to"):
-                    self.clock.advance_to(k + pes.size)
                 if self.compensator is not None and k + pes.size > self.start:
                     if k < self.start:
                         pes, k = pes[self.start - k:], self.start
@@ -331,11 +333,16 @@ class CompensatorLoop:
                         self.method_error = f"{failed.name or type(failed).__name__}: {type(exc).__name__}: {exc}"
                         self.compensator = Replay(self.info, self.lookahead, self.channel, self._asked)
                         inj = self.compensator.process(k, pes)
+                    t1 = time.perf_counter()
                     missing = inj.first_sample - (self.start + self.sent)
                     if missing > 0:  # PES batches were lost: keep the stream contiguous (hold)
                         self._send(np.full(missing, self.last_value))
                     self._send(inj.values[max(-missing, 0):])
-                    if time.perf_counter() - t0 > slack_s:
+                    busy = time.perf_counter() - t0
+                    self.counters.compute_s += t1 - t0
+                    self.counters.send_s += busy - (t1 - t0)
+                    self.counters.computed_samples += pes.size
+                    if busy > slack_s:
                         self.counters.late += 1
                     if k + pes.size > self.next_heartbeat:
                         self.next_heartbeat += self.info.sectors
