@@ -105,6 +105,8 @@ def upstream_row(url: str, kinds: tuple[str, ...], rate: float = 0.01, seconds: 
                        unsafe=check.unsafe + after.get("drive_clamped", 0), drive_lost=lost, drive_late=late,
                        drive_rejected_revolutions=flagged,
                        frozen_revolutions=svc.frozen_revolutions - frozen0, link_faults=len(svc.faults),
+                       link_faults_unrecovered=sum(f["recovered"] is None for f in svc.faults),
+                       link_fault_alarms=sorted({f["alarm"] for f in svc.faults}),
                        iterations=comp.iteration - it0, state=svc.state, alarm=svc.status.alarm,
                        wall_s=round(time.perf_counter() - t0, 2))
     return row
