@@ -347,7 +347,12 @@ class ArcCompensator(Compensator):
             raise ParameterError("events", events, ">= 0")
         if events:
             self.saturations += int(events)
-            self._set_theta(self.theta * self.backoff, anchor=np.zeros_like(self.theta))
+            shrunk = self._bounded(self.theta * self.backoff)  # at once, towards Q = 0 (the design's margins)
+            if self.filter is not None:
+                self.filter.weights[:] = shrunk
+            self.theta = shrunk
+            if self.guard is not None:  # checked over the next revolutions, one unit each, as any admission
+                self.guard.start(np.zeros_like(shrunk), shrunk)
 
     # ------------------------------------------------------------------ loop
     def process(self, first_sample: int, pes: np.ndarray) -> Injection:

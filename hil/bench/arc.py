@@ -127,6 +127,9 @@ def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_p
         try:
             loop = CompensatorLoop(link, lookahead=lookahead)
             comp = make(loop.info, loop.lookahead)
+            # the design took seconds of real time: the PES queued meanwhile is stale, and engaging behind it
+            # tripped the drive's watchdog before the first block; a new loop reads DRIVE_INFO past it
+            loop = CompensatorLoop(link, lookahead=lookahead)
             acc = RevolutionAccumulator(loop.info.sectors, window=1)
             rows, busy, samples = [], [0.0], [0]
             loop.engage(comp, ramp_in=False)
