@@ -1,28 +1,9 @@
 """Placement of a batch stream by its 4-bit sequence counter, with anchors.
 
-A counter this short cannot tell a lost batch from a corrupted counter by itself;
-what tells them apart is what follows. :class:`Reassembler` places:
-
-- a batch that directly follows the last placed one at once (the normal flow);
-- a batch after a gap (the head of a *chain* of consecutive batches) once
-  ``confirm`` batches follow it consecutively, or once a later batch jumps
-  further ahead consistently (loss around it), or an anchor says where the
-  stream is;
-- a batch that closes the gap before a waiting chain (a reordered one) at once,
-  the chain still waiting for its confirmation.
-
-A batch up to ``REORDER_DEPTH`` behind the last placed came late (or twice) and
-is dropped. A counter that is contradicted is dropped and counted: a batch
-further behind, or the head of a chain whose continuation does not fit. Until
-the next confirmation or anchor every batch then waits for ``confirm``
-successors, so two corrupted counters in a row are rarely taken for the stream
-(measured: 8e-5 of batches misplaced with 2 % of counters corrupted, none with
-loss, duplication or reordering alone; see tests/test_reassembly.py). After
-``MAX_GAP`` batches without a place, or when the stream carries on from a batch
-taken as late (the counter went round: a loss of 11-15 batches), the counter is
-ambiguous: batches are dropped until the next anchor (the drive's DRIVE_SYNC),
-which fixes the counter of the next batch outright. A loss of exactly 16
-batches cannot be seen in the counter; the anchor puts it right.
+:class:`Reassembler` places a batch that follows the last one at once, a batch after a gap once enough
+successors confirm it (or an anchor, the drive's DRIVE_SYNC, says where the stream is), drops late
+duplicates and contradicted counters (counted), and waits for the next anchor when the counter has become
+ambiguous. The rules and their measured error rates: ``docs/protocol.md``.
 """
 
 from __future__ import annotations

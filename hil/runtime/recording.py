@@ -1,51 +1,10 @@
 """Run recording: every run goes into one directory that numpy and json read without ``hil``.
 
-Format (schema ``hil-run``, version 1)
---------------------------------------
-
-A run directory holds::
-
-    meta.json            schema, schema_version, start_time (ISO 8601 UTC), start_time_unix,
-                         config (the run's configuration), drive (DriveInfo fields), streams
-                         (per file: dtype, unit, columns)
-    pes.f32              PES, float32 little-endian, one value per sample, in tracks
-    pes_index.i64        int64 little-endian pairs (first_sample, count), one per block of pes.f32
-    injection.f32        injected value, float32 little-endian, one per sample, in the channel's
-                         unit (DAC: the drive's DAC units; REF: tracks)
-    injection_index.i64  int64 pairs (first_sample, count), one per block of injection.f32
-    segments.jsonl       one JSON object per channel change:
-                         {"offset": o, "first_sample": k, "channel": "DAC"} -- values of
-                         injection.f32 from position o on are on that channel
-    telemetry.jsonl      one JSON object per line: {"t": unix time, "kind": k, "data": {...}};
-                         kinds from the service (stats, state, link, alarm, ...) and "recorder"
-                         (written at close: {"state": "closed", "dropped_blocks": n, ...});
-                         non-finite numbers are written as null
-
-Streams are append-only; blocks appear in the order they were recorded, and the sample
-index of each value comes from the index file (gaps and dropped blocks are allowed).
-Reading with numpy only::
-
-    pes = np.fromfile(run / "pes.f32", dtype="<f4")
-    idx = np.fromfile(run / "pes_index.i64", dtype="<i8").reshape(-1, 2)
-    first, count = idx[:, 0], idx[:, 1]
-    offset = np.cumsum(count) - count                   # position of each block in pes.f32
-    sample = np.repeat(first - offset, count) + np.arange(count.sum())
-    meta = json.loads((run / "meta.json").read_text())
-    events = [json.loads(line) for line in open(run / "telemetry.jsonl")]
-
-There is no footer: a run cut by a crash is read the same way. Data files are written
-before their index, so after a crash the index may lack the last block (those values are
-ignored) or, after a crash mid-write, the last JSON line may be torn and a file may end in a
-partial value; :func:`load_run` drops both.
-
-Writer
-------
-The caller only converts to bytes and appends to an in-memory list (bounded by
-``max_pending_bytes``; a block that does not fit is dropped and counted in
-:attr:`Recorder.dropped_blocks`, never waited for). A background thread writes the list
-every ``flush_interval_s`` and whenever one second of samples (``fs_hz``) is pending, with
-one unbuffered ``write`` per file, so what was written is on the OS side and survives a
-crash of the process. Files are fsync'ed at close.
+Streams of PES and injection (float32 with int64 block indexes), channel segments and telemetry lines,
+append-only, with no footer: a run cut by a crash reads the same way (:func:`load_run` drops a torn last
+line or value). The caller only converts and appends to a bounded in-memory list (a block that does not
+fit is dropped and counted); a background thread writes. The format, field by field, and how to read it
+with numpy alone: ``docs/recording.md``.
 """
 
 from __future__ import annotations

@@ -1,37 +1,10 @@
 """Non-blocking telemetry publisher for the real-time loop.
 
-The loop calls :meth:`TelemetryPublisher.state`, ``stats``, ``link``, ``alarm``
-and ``pes``; each only stamps the message and enqueues it. A background thread
-puts the messages on zenoh. Two queues sit in between:
-
-- events (``state``, ``alarm``): unbounded, never dropped, sent first, with
-  reliable delivery and congestion control ``BLOCK``;
-- streams (``stats``, ``link``, ``pes``): bounded at ``queue_size``; when full
-  the oldest message is dropped and counted in :attr:`TelemetryPublisher.dropped`,
-  and zenoh itself drops rather than blocks (congestion control ``DROP``).
-
-JSON payloads (encoding ``application/json``) carry ``schema`` (=
-:data:`~hil.core.SCHEMA_VERSION`), ``time`` (Unix seconds, the
-caller's if it gave one), ``station`` and ``drive`` beside the caller's fields;
-numpy values are welcome and NaN or inf are sent as ``null`` (strict JSON).
-The fields the monitor reads:
-
-- state: ``state`` (str), ``method`` (str or null), ``params`` (dict)
-- stats: ``revolution``, ``pes_3sigma_pct`` (that revolution), ``rro_3sigma_pct``, ``nrro_3sigma_pct`` and
-  ``window_pes_3sigma_pct`` over the last ``window_revolutions`` (a sliding window, or the revolutions of
-  the injection table in effect since revolution ``table_revolution``, ``Compensator.table_since``; ``null``
-  where none is held), ``internals`` (dict of numbers,
-  ``Compensator.internals()``)
-- link: ``late``, ``lost``, ``clamped``, ``lookahead``
-- alarm: ``level``, ``message``
-
-``pes`` payloads are one revolution of PES as little-endian float32 bytes,
-encoding ``application/octet-stream;<f4;unit=track``, with a JSON attachment
-``{"schema", "dtype": "<f4", "unit": "track", "time", "revolution", "station", "drive"}``.
-
-While the publisher lives it holds the liveliness token ``hil/<station>/<drive>/alive``
-and answers queries on its ``state`` key with the last state sent, so a monitor
-that starts late sees the state at once.
+The loop's calls (``state``, ``stats``, ``link``, ``alarm``, ``pes``) only stamp and enqueue; a
+background thread puts the messages on zenoh: events unbounded, reliable, never dropped; streams bounded,
+the oldest dropped and counted. JSON payloads carry ``schema`` (:data:`~hil.core.SCHEMA_VERSION`),
+``time``, ``station`` and ``drive``. The keys, the fields the monitor reads and the PES payload's
+layout: ``docs/telemetry.md``.
 """
 
 from __future__ import annotations
