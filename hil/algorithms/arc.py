@@ -333,13 +333,12 @@ class ArcCompensator(Compensator):
         scale, _ = self._t_scale(theta)
         return theta * (scale * (1 - 1e-9)) if scale < 1.0 else theta
 
-    def _set_theta(self, theta: np.ndarray, anchor: np.ndarray | None = None) -> None:
-        """Bound ``theta``, make it the adaptive filter's, and apply it (through the margin guard from ``anchor``)."""
+    def _set_theta(self, theta: np.ndarray) -> None:
+        """Bound ``theta``, make it the adaptive filter's, and apply it (guarded: admitted from ``Q = 0`` at once)."""
         theta = self._bounded(theta)
         if self.filter is not None:
             self.filter.weights[:] = theta
-        self.theta = theta if self.guard is None else self.guard.admit(
-            self.theta if anchor is None else anchor, theta)
+        self.theta = theta if self.guard is None else self.guard.admit(np.zeros_like(theta), theta)
 
     def report_saturation(self, events: int) -> None:
         """DAC saturation the drive saw (the loop passes its DRIVE_STATUS flag): counted; shrinks ``theta``."""
@@ -457,7 +456,7 @@ class ArcCompensator(Compensator):
             raise ParameterError("state.theta", f"shape {theta.shape}", f"{self.theta.size} finite values")
         if self.filter is not None and state.get("adapt") == self.adapt and "adaptive_filter" in state:
             self.filter.set_state(state["adaptive_filter"])
-        self._set_theta(theta, anchor=np.zeros_like(self.theta))
+        self._set_theta(theta)
         self.saturations = int(state.get("saturations", 0))
         self.clipped = int(state.get("clipped", 0))
         self._reset_signals()

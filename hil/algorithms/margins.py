@@ -83,17 +83,12 @@ def frequency_margins(loop: np.ndarray, freq_hz: np.ndarray) -> Margins:
 class LoopFamily:
     """The drive's loop with the plug-in on a frequency grid, for each of ``models`` (``Q`` varies).
 
-    ``at="plant"``: the loop broken at the plant input, ``G (C + z^-L v)``;
-    ``at="injection"``: broken at the injection, ``R z^-L v`` (``1 + L = 1/zeta``).
-    ``v = -K/(1 - K G_hat)`` with ``K = K_o + Q D``; ``G``, ``C`` (or ``R``) from each model
-    (``plant_response``, ``controller_response``, ``process_sensitivity`` of a frequency in Hz);
-    ``q_taps``: the length of the ``Q`` whose responses it gives.
+    The loop broken at the plant input, ``G (C + z^-L v)``, ``v = -K/(1 - K G_hat)`` with
+    ``K = K_o + Q D``; ``G`` and ``C`` from each model (``plant_response``, ``controller_response`` of
+    a frequency in Hz); ``q_taps``: the length of the ``Q`` whose responses it gives.
     """
 
-    def __init__(self, design, models: Sequence[Any], freq_hz: np.ndarray | None = None, at: str = "plant",
-                 q_taps: int = 0):
-        if at not in ("plant", "injection"):
-            raise ParameterError("at", at, "'plant' or 'injection'")
+    def __init__(self, design, models: Sequence[Any], freq_hz: np.ndarray | None = None, q_taps: int = 0):
         if not models:
             raise ParameterError("models", "none", "at least one drive model")
         self.freq_hz = f = margin_grid(design) if freq_hz is None else np.asarray(freq_hz, dtype=float)
@@ -103,11 +98,9 @@ class LoopFamily:
         delay = np.exp(-1j * th * design.plant.lookahead)
         self._paths = []  # (the drive's own loop, the factor of v) per model
         for model in models:
-            if at == "plant":
-                g = model.plant_response(f)
-                self._paths.append((g * model.controller_response(f), g * delay))
-            else:
-                self._paths.append((np.zeros_like(f, dtype=complex), model.process_sensitivity(f) * delay))
+            g = model.plant_response(f)
+            self._paths.append((g * model.controller_response(f), g * delay))
+        self._own: list[Margins] | None = None  # the drive's own loop's margins (no design in them)
 
     def _set_design(self, design) -> None:
         th = design.plant.theta(self.freq_hz)
@@ -151,8 +144,12 @@ class LoopFamily:
         return all(meets(m, floor) for m in self.margins(plug_in=False))
 
     def margins(self, q_response: np.ndarray | None = None, plug_in: bool = True) -> list[Margins]:
-        """Margins per model (``plug_in=False``: the drive's own loop, ``v = 0``)."""
-        v = self.plug_in(q_response) if plug_in else None
+        """Margins per model (``plug_in=False``: the drive's own loop, ``v = 0``, computed once)."""
+        if not plug_in:
+            if self._own is None:
+                self._own = [self.model_margins(i, None) for i in range(self.size)]
+            return self._own
+        v = self.plug_in(q_response)
         return [self.model_margins(i, v) for i in range(self.size)]
 
 
@@ -178,10 +175,9 @@ def summary(margins: Sequence[Margins]) -> dict[str, float]:
             "worst_phase_margin_deg": min(abs(m.phase_deg) for m in margins)}
 
 
-def loop_margins(design, model, freq_hz: np.ndarray | None = None, q_response: np.ndarray | None = None,
-                 at: str = "plant") -> Margins:
+def loop_margins(design, model, freq_hz: np.ndarray | None = None, q_response: np.ndarray | None = None) -> Margins:
     """MGM/MPM of the drive's loop with the repetitive controller on one model (:class:`LoopFamily`)."""
-    return LoopFamily(design, [model], freq_hz, at).margins(q_response)[0]
+    return LoopFamily(design, [model], freq_hz).margins(q_response)[0]
 
 
 class _Corner:
