@@ -131,7 +131,7 @@ def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_p
             # tripped the drive's watchdog before the first block; a new loop reads DRIVE_INFO past it
             loop = CompensatorLoop(link, lookahead=lookahead)
             acc = RevolutionAccumulator(loop.info.sectors, window=1)
-            rows, busy, samples = [], [0.0], [0]
+            rows, samples = [], [0]
             loop.engage(comp, ramp_in=False)
             t_end = time.perf_counter() + seconds
 
@@ -140,15 +140,6 @@ def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_p
                 rows.extend(row for _, row in acc.feed(k, pes))
                 return time.perf_counter() >= t_end
 
-            process = comp.process
-
-            def timed(k, pes):
-                t0 = time.perf_counter()
-                out = process(k, pes)
-                busy[0] += time.perf_counter() - t0
-                return out
-
-            comp.process = timed
             loop.run(on_pes, seconds=seconds + 5)
             serve_tail(loop)
             loop.disengage()
@@ -160,7 +151,8 @@ def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_p
     return {"lookahead_samples": loop.lookahead, "seconds": seconds, "scheduling": sched, "samples": samples[0],
             "on_time_fraction": round(1 - late / max(samples[0], 1), 6), "late_samples": late,
             "lost": counters["pes_lost"] + counters.get("drive_lost", 0),
-            "compute_us_per_sample": round(1e6 * busy[0] / max(samples[0], 1), 1),
+            "compute_us_per_sample": counters["compute_us_per_sample"],  # the loop's own split
+            "send_us_per_sample": counters["send_us_per_sample"],
             "pes_3sigma_pct": _three_sigma(np.array(rows), min(200, len(rows) // 2)) if rows else None,
             "compensator": comp}
 
