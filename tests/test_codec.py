@@ -118,6 +118,23 @@ def test_fast_batch_path_matches_cantools(name):
         assert decode(message.frame_id, reference).counts.dtype == np.int16
 
 
+@pytest.mark.parametrize("name", [n for n in BATCH_MESSAGES if n.startswith("INJ")])
+def test_injection_frames_are_encode_of_each_batch_across_the_counter_wrap(name):
+    message = codec.database().get_message_by_name(name)
+    batch, fd = len(message.signals) - 1, message.is_fd
+    channel = Channel.DAC if "DAC" in name else Channel.REF
+    counts = np.random.default_rng(3).integers(-2047, 2048, size=20 * batch).astype(np.int16)
+    frames = codec.injection_frames(channel, 13, counts, fd)  # counters 13, 14, 15, 0, 1, ...
+    assert frames == [encode(InjectionBatch(channel, (13 + i) % 16, counts[i * batch:(i + 1) * batch]), fd)
+                      for i in range(20)]
+    with pytest.raises(ParameterError, match="counts"):
+        codec.injection_frames(channel, 0, counts[:-1], fd)  # not a whole number of batches
+    with pytest.raises(ParameterError, match="counts"):
+        codec.injection_frames(channel, 0, np.full(batch, -2048, np.int16), fd)  # the reserved count
+    with pytest.raises(ParameterError, match="seq"):
+        codec.injection_frames(channel, 16, counts, fd)
+
+
 def test_decoded_fields_and_types():
     frame = decode(0x100, bytes.fromhex("1300ffff7f010800"))
     assert frame.counts.dtype == np.int16 and frame.counts.shape == (5,)

@@ -12,7 +12,8 @@ from hil.bench.harness import drive_process, readline
 from hil.core import Channel
 from hil.protocol import codec
 from hil.protocol.link import Link, bus_config
-from hil.runtime.loop import CompensatorLoop, LoopCounters
+from hil.runtime.counters import LoopCounters
+from hil.runtime.loop import CompensatorLoop
 
 
 def _run(loop, comp, samples):
@@ -81,10 +82,14 @@ def test_out_of_range_injection_never_reaches_the_drive_and_is_counted():
             _run(loop, _Square(loop.info, loop.lookahead), 20 * 120)
     assert loop.counters.clamped > 0  # the compensator's safety limits cut it
     assert loop.counters.drive_status.get("drive_clamped", 0) == 0  # the drive never saw it
-    # the loop's time split: every PES sample handed to the method is counted, its compute and send timed
+    # the loop's time split: every PES sample handed to the method is counted, each stage of its block timed,
+    # and every block's turnaround (the drive's send stamp to our send) recorded and ordered
     counters = loop.counters.to_dict()
     assert loop.counters.computed_samples >= 20 * 120 - loop.lookahead
-    assert counters["compute_us_per_sample"] > 0 and counters["send_us_per_sample"] > 0
+    for stage in ("receive_cpu", "place", "compute", "output", "send"):
+        assert counters[f"{stage}_us_per_sample"] > 0, stage
+    assert loop.counters.turnaround.count >= (20 * 120 - loop.lookahead) // (loop.lookahead * 4)
+    assert 0 < counters["turnaround_us_p50"] <= counters["turnaround_us_p99"] <= counters["turnaround_us_max"]
 
 
 @pytest.mark.slow

@@ -171,7 +171,8 @@ def _loop_without_link():
     """A CompensatorLoop's placement state alone (graham2006: 5-sample batches, 120 sectors)."""
     from types import SimpleNamespace
 
-    from hil.runtime.loop import CompensatorLoop, LoopCounters
+    from hil.runtime.counters import LoopCounters
+    from hil.runtime.loop import CompensatorLoop
 
     loop = object.__new__(CompensatorLoop)
     loop.batch, loop.info, loop.counters = 5, SimpleNamespace(sectors=120, pes_lsb_track=1.0), LoopCounters()

@@ -308,14 +308,14 @@ class _BatchLayout:
     def batch(self) -> int:
         return len(self.starts)
 
-    def check(self, seq: int, counts: Any) -> list[int]:
-        """Validated counts as Python ints (encode side: raises ParameterError)."""
+    def check(self, seq: int, counts: Any, batches: int = 1) -> list[int]:
+        """Validated counts of ``batches`` batches as Python ints (encode side: raises ParameterError)."""
         arr = np.asarray(counts)
-        if arr.shape != (self.batch,) or arr.dtype.kind not in "iu":
+        if arr.shape != (self.batch * batches,) or arr.dtype.kind not in "iu":
             raise ParameterError("counts", f"{arr.dtype} array of shape {arr.shape}",
-                                 f"{self.batch} integer counts for {self.name}")
+                                 f"{self.batch * batches} integer counts for {batches} x {self.name}")
         values = arr.tolist()
-        if min(values) < self.lo or max(values) > self.hi:
+        if values and (min(values) < self.lo or max(values) > self.hi):
             raise ParameterError("counts", [v for v in values if not self.lo <= v <= self.hi],
                                  f"[{self.lo}, {self.hi}]")
         if not isinstance(seq, int | np.integer) or not 0 <= seq < 1 << self.seq_bits:
@@ -414,6 +414,22 @@ def encode(frame: Frame, fd: bool = False) -> tuple[int, bytes]:
         return message.frame_id, bytes(message.encode(signals, scaling=False))
     except cantools.database.EncodeError as e:  # e.g. signals not matching the DRIVE_INFO page
         raise ParameterError(frame.message, signals, str(e)) from e
+
+
+def injection_frames(channel: Channel, seq: int, counts: np.ndarray, fd: bool = False) -> list[tuple[int, bytes]]:
+    """Consecutive injection batches for ``channel`` as ``(arbitration_id, payload)``, their counters from
+    ``seq`` on (modulo ``SEQ_MODULO``): what ``encode(InjectionBatch(...))`` gives for each, validated once.
+
+    ``counts`` holds a whole number of batches; raises :class:`ParameterError` as :func:`encode` does.
+    """
+    stream = _STREAM.get(channel)
+    if stream is None:
+        raise ParameterError("InjectionBatch.channel", channel, "Channel.DAC or Channel.REF")
+    lay = _LAYOUT[bool(fd), stream]
+    b = lay.batch
+    values = lay.check(seq, counts, len(counts) // b)
+    return [(lay.frame_id, lay.pack((seq + i) % SEQ_MODULO, values[i * b:(i + 1) * b]))
+            for i in range(len(values) // b)]
 
 
 def decode(arbitration_id: int, data: bytes) -> Frame:

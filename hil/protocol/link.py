@@ -73,6 +73,8 @@ class Link:
     def __init__(self, bus: can.BusABC):
         self.bus = bus
         self.counters = LinkCounters()
+        #: the bus's time stamp (``time.time()`` scale) of the first frame the last :meth:`poll` returned
+        self.first_stamp: float | None = None
 
     @classmethod
     def open(cls, link: str | None = None, **overrides: Any) -> Link:
@@ -99,6 +101,7 @@ class Link:
         """Decoded frames received within ``timeout`` s (then everything already queued)."""
         out = []
         msg = self.bus.recv(timeout)
+        self.first_stamp = None if msg is None else msg.timestamp
         while msg is not None:
             self.counters.rx += 1
             if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:

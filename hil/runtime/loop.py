@@ -23,7 +23,6 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 
 import can
 import numpy as np
@@ -35,8 +34,9 @@ from hil.protocol.busload import choose_layout
 from hil.protocol.link import Link
 from hil.protocol.reassembly import REORDER_DEPTH, Reassembler
 
+from .counters import LoopCounters
 from .priority import tune_interpreter
-from .safety import Ramp, SafetyLimits
+from .safety import OutputStage, Ramp, SafetyLimits, injection_counts
 
 INFO_RETRY_S = 0.5  #: INFO_REQUEST is repeated this often while DRIVE_INFO pages are missing
 
@@ -53,35 +53,6 @@ def _link_errors() -> Iterator[None]:
     except (can.CanError, OSError) as exc:
         text = str(exc).split("Traceback")[0].strip() or type(exc).__name__  # python-can appends a traceback
         raise LinkFault(f"bus error: {text.splitlines()[0]}") from exc
-
-
-@dataclass
-class LoopCounters:
-    pes_batches: int = 0
-    pes_lost: int = 0  # PES batches missing (sequence gaps)
-    pes_dropped: int = 0  # PES batches dropped: duplicates, stale ones, contradicted counters
-    pes_reordered: int = 0  # PES batches that came late (placed, or dropped if already passed)
-    pes_stalls: int = 0  # PES arrival gaps longer than the loop's ``stall_s`` (latency spikes)
-    drive_rejected_revolutions: int = 0  # DRIVE_STATUS frames flagging frames the drive rejected
-    drive_saturated_revolutions: int = 0  # DRIVE_STATUS frames flagging DAC saturation (told to the method)
-    sent_batches: int = 0
-    clamped: int = 0  # samples limited by the safety limits
-    late: int = 0  # batches whose answer left later than the slack allows (our estimate)
-    compute_s: float = 0.0  # wall time in the method's process() (the algorithm)
-    send_s: float = 0.0  # wall time from its answer to the frames sent (ramp, limits, rounding, framing, send)
-    computed_samples: int = 0  # PES samples those blocks held
-    drive_status: dict = field(default_factory=dict)  # last DRIVE_STATUS, as numbers
-
-    def to_dict(self) -> dict:
-        return {"pes_batches": self.pes_batches, "pes_lost": self.pes_lost, "pes_dropped": self.pes_dropped,
-                "pes_reordered": self.pes_reordered, "pes_stalls": self.pes_stalls,
-                "drive_rejected_revolutions": self.drive_rejected_revolutions,
-                "drive_saturated_revolutions": self.drive_saturated_revolutions,
-                "sent_batches": self.sent_batches,
-                "clamped": self.clamped, "late": self.late,
-                "compute_us_per_sample": round(1e6 * self.compute_s / max(self.computed_samples, 1), 2),
-                "send_us_per_sample": round(1e6 * self.send_s / max(self.computed_samples, 1), 2),
-                **self.drive_status}
 
 
 def request_info(link: Link, timeout: float = 3.0) -> tuple[DriveInfo, int]:
@@ -134,7 +105,7 @@ class CompensatorLoop:
         self.pes_next: int | None = None  # sample index of the next PES batch
         self.pes_received = 0  # end of the furthest PES batch placed
         self.status_sample = 0  # pes_next when the last DRIVE_STATUS arrived (the drive's heartbeat)
-        self.last_value = 0.0
+        self.output: OutputStage | None = None  # the engaged channel's ramp, limits and rounding
         #: why the compensator raised (it was replaced by a :class:`Replay`), for the service to act on
         self.method_error: str | None = None
         self.heartbeat_counter = 0
@@ -171,7 +142,8 @@ class CompensatorLoop:
     def _engaged(self, compensator: Compensator, start: int, ramp_in: bool) -> None:
         self.compensator, self.channel, self.start = compensator, compensator.channel, start
         self.ramp = Ramp(self.info.sectors, 0.0 if ramp_in else 1.0)
-        self.last_value = 0.0
+        lsb = self.info.dac_lsb if self.channel is Channel.DAC else self.info.ref_lsb_track
+        self.output = OutputStage(self.limits_for(self.channel), lsb, self.ramp)
         self.sent = 0
         self._asked = np.zeros(self.info.sectors)  # the last revolution of injection asked for, by sector
         self._send(compensator.prime(start).values)  # at gain 0 when ramping in: the ramp starts after
@@ -193,23 +165,22 @@ class CompensatorLoop:
     # ---- data path ---------------------------------------------------------------------------
     def _send(self, values: np.ndarray) -> None:
         """Ramp, limit, quantise and send injection values for the next samples in order."""
-        lim = self.limits_for(self.channel)
-        self._asked[(self.start + self.sent + np.arange(values.size)) % self.info.sectors] = values
-        values, clamped, self.last_value = lim.apply(self.ramp.apply(values), self.last_value)
+        n, p = self.info.sectors, (self.start + self.sent) % self.info.sectors
+        head = min(values.size, n - p)
+        self._asked[p:p + head] = values[:head]
+        self._asked[:values.size - head] = values[head:head + n]
+        t0 = time.perf_counter()
+        counts, clamped = injection_counts(values, self.output)
         self.counters.clamped += clamped
-        lsb = self.info.dac_lsb if self.channel is Channel.DAC else self.info.ref_lsb_track
-        counts, _ = codec.quantise(values, lsb)
         if self.on_injection is not None:
-            self.on_injection(self.start + self.sent, self.channel, counts * lsb)
-        b = self.batch
-        frames = []
-        for i in range(0, counts.size, b):
-            seq = (self.sent // b) % codec.SEQ_MODULO
-            frames.append(codec.encode(codec.InjectionBatch(channel=self.channel, seq=seq,
-                                                            counts=counts[i:i + b]), fd=self.fd))
-            self.sent += b
+            self.on_injection(self.start + self.sent, self.channel, counts * self.output.lsb)
+        frames = codec.injection_frames(self.channel, (self.sent // self.batch) % codec.SEQ_MODULO, counts, self.fd)
+        self.sent += counts.size
+        t1 = time.perf_counter()
         self.link.send_raw(frames)
         self.counters.sent_batches += len(frames)
+        self.counters.output_s += t1 - t0
+        self.counters.send_s += time.perf_counter() - t1
 
     def _heartbeat(self) -> None:
         self.heartbeat_counter = (self.heartbeat_counter + 1) % 256
@@ -306,8 +277,11 @@ class CompensatorLoop:
         t_end = None if seconds is None else time.perf_counter() + seconds
         last_pes = time.perf_counter()
         slack_s = (self.lookahead - self.batch) / self.info.fs_hz
+        c = self.counters
         while t_end is None or time.perf_counter() < t_end:
+            cpu = time.thread_time()
             frames = self.link.poll(0.02)
+            c.receive_cpu_s += time.thread_time() - cpu
             now = time.perf_counter()
             blocks: list[tuple[int, np.ndarray]] = []
             placed = [got for f in frames for got in self._frame(f)] + ([] if frames else self._release())
@@ -319,7 +293,9 @@ class CompensatorLoop:
                 else:
                     blocks.append(got)
             if blocks and now - last_pes > self.stall_s:
-                self.counters.pes_stalls += 1
+                c.pes_stalls += 1
+            t0 = time.perf_counter()
+            c.place_s += t0 - now
             for k, pes in blocks:  # contiguous PES handled as one block: one compensator call
                 last_pes = now
                 if self.compensator is not None and k + pes.size > self.start:
@@ -333,17 +309,16 @@ class CompensatorLoop:
                         self.method_error = f"{failed.name or type(failed).__name__}: {type(exc).__name__}: {exc}"
                         self.compensator = Replay(self.info, self.lookahead, self.channel, self._asked)
                         inj = self.compensator.process(k, pes)
-                    t1 = time.perf_counter()
+                    c.compute_s += time.perf_counter() - t0
                     missing = inj.first_sample - (self.start + self.sent)
                     if missing > 0:  # PES batches were lost: keep the stream contiguous (hold)
-                        self._send(np.full(missing, self.last_value))
+                        self._send(np.full(missing, self.output.last))
                     self._send(inj.values[max(-missing, 0):])
-                    busy = time.perf_counter() - t0
-                    self.counters.compute_s += t1 - t0
-                    self.counters.send_s += busy - (t1 - t0)
-                    self.counters.computed_samples += pes.size
-                    if busy > slack_s:
-                        self.counters.late += 1
+                    c.computed_samples += pes.size
+                    if time.perf_counter() - t0 > slack_s:
+                        c.late += 1
+                    if self.link.first_stamp is not None:
+                        c.turnaround.add(time.time() - self.link.first_stamp)
                     if k + pes.size > self.next_heartbeat:
                         self.next_heartbeat += self.info.sectors
                         self._heartbeat()
