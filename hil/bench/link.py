@@ -19,7 +19,7 @@ from hil.runtime.loop import CompensatorLoop, LinkFault
 from hil.runtime.priority import raise_priority, restore_priority
 
 from . import progress
-from .harness import drive_process, serve_tail
+from .harness import cpu_seconds, drive_process, serve_tail
 
 #: look-ahead of the lockstep run: deeper pipelining between the two processes, same numbers
 LOCKSTEP_REVOLUTIONS = 5
@@ -28,7 +28,7 @@ LOCKSTEP_REVOLUTIONS = 5
 _progress = progress("link")
 
 
-def _engaged_run(url: str, lookahead: int, revolutions: int | None, seconds: float | None) -> dict:
+def _engaged_run(url: str, lookahead: int, revolutions: int | None, seconds: float | None, drive_pid: int) -> dict:
     with Link.open(url) as link:
         loop = CompensatorLoop(link, lookahead=lookahead)
         n = loop.info.sectors
@@ -45,17 +45,22 @@ def _engaged_run(url: str, lookahead: int, revolutions: int | None, seconds: flo
                 t_end is not None and time.perf_counter() >= t_end)
 
         fault = None
+        cpu, drive_cpu = time.process_time(), cpu_seconds(drive_pid)
         try:
             loop.run(on_pes, seconds=None if seconds is None else seconds + 5)
         except LinkFault as exc:  # reported, not raised: the figures so far still say what happened
             fault = str(exc)
             _progress(f"link fault after {done[0] // n} revolutions: {fault}")
         wall = time.perf_counter() - t0
+        cpu = time.process_time() - cpu
+        drive_cpu = None if drive_cpu is None else cpu_seconds(drive_pid) - drive_cpu
         if fault is None:
             serve_tail(loop)
             loop.disengage()
         return {"samples": done[0], "wall_s": wall, "fs_hz": loop.info.fs_hz, "sectors": n,
-                "lookahead": loop.lookahead, "fault": fault, **loop.counters.to_dict()}
+                "lookahead": loop.lookahead, "fault": fault, "cpu_share": round(cpu / wall, 3),
+                "drive_cpu_share": None if drive_cpu is None else round(drive_cpu / wall, 3),
+                **loop.counters.to_dict()}
 
 
 def bench_link(preset: str = "graham2006", seconds: float = 60.0, revolutions: int = 2000,
@@ -68,20 +73,24 @@ def bench_link(preset: str = "graham2006", seconds: float = 60.0, revolutions: i
     n = load_preset(preset).sectors
     realtime_lookahead = realtime_lookahead or n
     _progress(f"lockstep: {revolutions} revolutions of {preset}, look-ahead {LOCKSTEP_REVOLUTIONS} revolutions")
-    with drive_process(preset, "lockstep", seconds=seconds + 600) as (_, url):
-        lock = _engaged_run(url, LOCKSTEP_REVOLUTIONS * n, revolutions, None)
+    with drive_process(preset, "lockstep", seconds=seconds + 600) as (proc, url):
+        lock = _engaged_run(url, LOCKSTEP_REVOLUTIONS * n, revolutions, None, proc.pid)
     _progress(f"real time: {seconds:.0f} s with a look-ahead of {realtime_lookahead} samples")
     extra = ("--rt-priority", str(rt_priority)) if rt_priority else ()
-    with drive_process(preset, "realtime", seconds=seconds + 60, extra=extra) as (_, url):
+    with drive_process(preset, "realtime", seconds=seconds + 60, extra=extra) as (proc, url):
         sched = raise_priority(rt_priority)
-        rt = _engaged_run(url, realtime_lookahead, None, seconds)
+        rt = _engaged_run(url, realtime_lookahead, None, seconds, proc.pid)
         restore_priority()
     late = rt.get("drive_late", 0)
     fs = lock["fs_hz"]
     fd = choose_layout(fs, n)
+    split = [f"{stage}_us_per_sample" for stage in ("receive_cpu", "place", "compute", "output", "send")]
+    split += [f"turnaround_us_{q}" for q in ("p50", "p99", "max")]
     return {
         "preset": preset,
         "lockstep_speed_x_realtime": round(lock["samples"] / fs / lock["wall_s"], 2),
+        "lockstep_cpu_share": {"compensator": lock["cpu_share"], "drive": lock["drive_cpu_share"]},
+        "lockstep_split": {k: lock[k] for k in split},
         "lockstep_lookahead_samples": lock["lookahead"],
         "lockstep_lost": lock["pes_lost"] + lock.get("drive_lost", 0),
         "lockstep_fault": lock["fault"],
@@ -90,6 +99,8 @@ def bench_link(preset: str = "graham2006", seconds: float = 60.0, revolutions: i
         "realtime_late_samples": late,
         "realtime_lost": rt["pes_lost"] + rt.get("drive_lost", 0),
         "realtime_fault": rt["fault"],
+        "realtime_cpu_share": {"compensator": rt["cpu_share"], "drive": rt["drive_cpu_share"]},
+        "realtime_split": {k: rt[k] for k in split},
         "lookahead_samples": rt["lookahead"],
         "realtime_scheduling": sched,
         "busload_pct": round(busload(fs, n, fd=fd)["busload_pct"], 2),
