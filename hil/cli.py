@@ -64,7 +64,7 @@ def _bench_arc(args: argparse.Namespace) -> int:
     rows = tuple(r for r in (",".join(ROWS) if args.rows == "all" else args.rows or "").split(",") if r)
     return _print(bench_arc(args.preset, args.seconds, args.lookahead, args.seed, rows,
                             args.locations, plot=args.plot, realtime_seconds=args.realtime_seconds,
-                            realtime_lookahead=args.realtime_lookahead, rt_priority=args.rt_priority,
+                            realtime_lookaheads=args.realtime_lookaheads, rt_priority=args.rt_priority,
                             model=args.model, oracle=not args.no_oracle), args.json)
 
 
@@ -193,8 +193,10 @@ def _bench_parsers(parser: argparse.ArgumentParser) -> None:
     ba.add_argument("--seed", type=int, default=1)
     ba.add_argument("--rows", default=None, help="the paper's Table I rows, comma-separated, or all (default: none)")
     ba.add_argument("--plot", default=None, help="directory for the paper's figures 7-9 (PNG)")
-    ba.add_argument("--realtime-seconds", type=float, default=20.0, help="the real-time leg's length (0: skip)")
-    ba.add_argument("--realtime-lookahead", type=int, default=80, help="the real-time leg's look-ahead [samples]")
+    ba.add_argument("--realtime-seconds", type=float, default=10.0,
+                    help="length of each real-time run (0: skip the real-time leg)")
+    ba.add_argument("--realtime-lookaheads", default="5,10,20,40,80",
+                    help="the real-time runs' look-aheads [samples], comma-separated (default 5,10,20,40,80)")
     ba.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority of the real-time leg (0: off)")
     ba.add_argument("--locations", type=int, default=0, help="RRO profiles/seeds of the Table II comparison")
     _model_args(ba)

@@ -35,6 +35,17 @@ def check_numbers(args: argparse.Namespace) -> None:
         raise UsageError("--baseline-revolutions", str(args.baseline_revolutions), "an integer >= 0")
 
 
+def _sample_counts(text: str, field: str) -> tuple[int, ...]:
+    """Comma-separated whole numbers of samples, each > 0."""
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if not values or min(values) <= 0:
+        raise UsageError(field, text, "comma-separated integers > 0, e.g. 5,10,20")
+    return values
+
+
 def _json_object(text: str, field: str = "--params") -> dict:
     try:
         value = json.loads(text)
@@ -228,7 +239,9 @@ def check(args: argparse.Namespace) -> None:
 
         if not Path(args.run).is_dir():
             raise UsageError("RUN", args.run, "a run directory recorded by hil run --record-dir", "no such directory")
-    elif (cmd == "demo" or cmd.startswith("bench")) and getattr(args, "preset", None) is not None:
+    if cmd == "bench arc":
+        args.realtime_lookaheads = _sample_counts(args.realtime_lookaheads, "--realtime-lookaheads")
+    if (cmd == "demo" or cmd.startswith("bench")) and getattr(args, "preset", None) is not None:
         from hil.bench.harness import check_preset  # the emulated drive's presets: the benches' business
 
         check_preset(args.preset)

@@ -24,10 +24,10 @@ for every LTI design (``Q = 0``) and for every adapted ``Q`` at the end of its r
 ``theory`` holds what the drive's known disturbance model predicts (no quantisation of the
 injection): the baseline NRRO, the steady state of each design, the Wiener ``Q`` of eq. (28)
 and the H2 (minimum-variance) floor of any linear feedback with this look-ahead.
-``realtime`` runs the three-period QR-RLS design against the drive in real time, by default
-with a look-ahead of 80 samples (about one revolution): on this link and machine shorter ones
-miss too many samples (a zero-injection run at 20 samples was 87 % on time), and a late
-answer the drive replaces by zeros is a model error for the feedback estimator.
+``realtime`` runs the three-period QR-RLS design against the drive in real time at each look-ahead of
+``REALTIME_LOOKAHEADS``, and reports for each the drive's on-time fraction, the PES 3 sigma and the loop's
+time split (receive, placement, compute, output, send per sample; turnaround from the drive's frame stamp
+to the injection sent). A late answer the drive replaces by zeros is a model error for the estimator.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ from hil.core import ParameterError
 from hil.runtime.loop import LinkFault
 
 from . import progress
-from .harness import drive_process, lockstep_run, serve_tail
+from .harness import drive_process, lockstep_run
 from .product import bench_model, oracle_comparison
 from .truth import truth_model
 
@@ -61,6 +61,7 @@ ROWS = {"no_q": ("none", 0, {}), "qrrls_16": ("qrrls", 16, PAPER), "qrrls_64": (
         "lms_128": ("lms", 128, {}), "lms_256": ("lms", 256, {})}
 #: real-time run: one regressor row per block keeps the inverse QR-RLS within the sample budget
 REALTIME = {"adapt": "qrrls", "n_q": 64, "rows_per_update": 1}
+REALTIME_LOOKAHEADS = (5, 10, 20, 40, 80)  #: the real-time leg's look-aheads [samples]
 
 
 _progress = progress("arc")
@@ -114,7 +115,8 @@ def _theory(p: Preset, model: DriveModel, designs: dict, lookahead: int) -> dict
 
 
 def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_priority: int) -> dict:
-    """``seconds`` of real time against the drive: its own late count over the samples engaged."""
+    """``seconds`` of real time against the drive at ``lookahead``: its own late count over the samples engaged,
+    the PES 3 sigma of the last revolutions, and the loop's time split and turnaround."""
     from hil.algorithms.stats import RevolutionAccumulator
     from hil.protocol.link import Link
     from hil.runtime.loop import CompensatorLoop
@@ -132,7 +134,6 @@ def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_p
             loop = CompensatorLoop(link, lookahead=lookahead)
             acc = RevolutionAccumulator(loop.info.sectors, window=1)
             rows, samples = [], [0]
-            loop.engage(comp, ramp_in=False)
             t_end = time.perf_counter() + seconds
 
             def on_pes(k, pes):
@@ -140,21 +141,17 @@ def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_p
                 rows.extend(row for _, row in acc.feed(k, pes))
                 return time.perf_counter() >= t_end
 
-            loop.run(on_pes, seconds=seconds + 5)
-            serve_tail(loop)
-            loop.disengage()
-            counters = loop.counters.to_dict()
+            counters = loop.run_engaged(comp, on_pes, seconds=seconds + 5)
         finally:
             link.close()
             restore_priority()
     late = counters.get("drive_late", 0)
+    split = {k: v for k, v in counters.items() if k.endswith("_us_per_sample") or k.startswith("turnaround_us")}
     return {"lookahead_samples": loop.lookahead, "seconds": seconds, "scheduling": sched, "samples": samples[0],
             "on_time_fraction": round(1 - late / max(samples[0], 1), 6), "late_samples": late,
             "lost": counters["pes_lost"] + counters.get("drive_lost", 0),
-            "compute_us_per_sample": counters["compute_us_per_sample"],  # the loop's own split
-            "send_us_per_sample": counters["send_us_per_sample"],
             "pes_3sigma_pct": _three_sigma(np.array(rows), min(200, len(rows) // 2)) if rows else None,
-            "compensator": comp}
+            **split, "compensator": comp}
 
 
 def compute_cost(preset: str = "perez2008", lookahead: int = 5, samples: int = 6000, block: int = 40,
@@ -186,13 +183,14 @@ def compute_cost(preset: str = "perez2008", lookahead: int = 5, samples: int = 6
 
 def bench_arc(preset: str = "perez2008", seconds: float = 10.0, lookahead: int = 5, seed: int = 1,
               rows: tuple[str, ...] = (), locations: int = 0, tail_revolutions: int = 600,
-              plot: str | None = None, realtime_seconds: float = 20.0, realtime_lookahead: int = 80,
+              plot: str | None = None, realtime_seconds: float = 10.0,
+              realtime_lookaheads: tuple[int, ...] = REALTIME_LOOKAHEADS,
               rt_priority: int = 0, model: str = "commission", oracle: bool = True,
               params: dict | None = None) -> dict:
     """The product's design from the commissioned model (and the oracle's), then optionally the paper's
     Table I (``rows``) / Table II (``locations``) on the same model; ``seconds`` of drive time per run.
 
-    ``realtime_seconds`` > 0 adds the real-time run of the product's design at ``realtime_lookahead``;
+    ``realtime_seconds`` > 0 adds a real-time run of the product's design at each of ``realtime_lookaheads``;
     ``plot`` a directory for the paper's Fig. 7-9 (PNG).
     """
     p = load_preset(preset)
@@ -313,18 +311,21 @@ def bench_arc(preset: str = "perez2008", seconds: float = 10.0, lookahead: int =
         _progress(f"location {i}: {cells}")
     result["locations"] = locs
     if realtime_seconds > 0:
-        _progress(f"real time: {realtime_seconds:.0f} s, look-ahead {realtime_lookahead}")
-        try:
-            rt = _realtime(preset, product(drive_model, **REALTIME), realtime_seconds, realtime_lookahead, seed,
-                           rt_priority)
-        except (LinkFault, RuntimeError) as exc:  # e.g. the drive's watchdog: the answers came too late
-            rt = {"lookahead_samples": realtime_lookahead, "error": str(exc)}
-        else:
-            comp = rt.pop("compensator")
-            rt["margins"] = _margins(comp.design, true_model)
-            rt["margins_with_q"] = _margins(comp.design, true_model, comp)
-        result["realtime"] = rt
-        _progress(f"real time {rt}")
+        result["realtime"] = []
+        for la in realtime_lookaheads:
+            _progress(f"real time: {realtime_seconds:.0f} s, look-ahead {la}")
+            try:
+                rt = _realtime(preset, product(drive_model, **REALTIME), realtime_seconds, la, seed, rt_priority)
+            except (LinkFault, RuntimeError) as exc:  # e.g. the drive's watchdog: the answers came too late
+                rt = {"lookahead_samples": la, "error": str(exc)}
+            else:
+                comp = rt.pop("compensator")
+                rt["margins"] = _margins(comp.design, true_model)
+                rt["margins_with_q"] = _margins(comp.design, true_model, comp)
+            if la == lookahead and "final_pes_3sigma_pct" in result:  # the lockstep run at the same look-ahead
+                rt["lockstep_pes_3sigma_pct"] = result["final_pes_3sigma_pct"]
+            result["realtime"].append(rt)
+            _progress(f"real time {rt}")
     if plot:
         from .arc_plots import plot_arc
 

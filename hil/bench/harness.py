@@ -10,13 +10,8 @@ import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
-
-if TYPE_CHECKING:
-    from hil.runtime.loop import CompensatorLoop
-
 
 #: seconds a started process may take to print its first line (imports and the servo loop's compilation
 #: take 5-10 s on this 2-core machine; far more under load)
@@ -89,19 +84,6 @@ def cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime (proc(5) fields 14, 15)
 
 
-def serve_tail(loop: CompensatorLoop, revolutions: int = 3) -> None:
-    """Keep an engaged ``loop`` serving ``revolutions`` more, so that the drive's last DRIVE_STATUS (one a
-    revolution) counts every sample served before. Pausing instead leaves the drive without injections,
-    which a real-time drive rightly counts as late (~200 samples at the end of every run)."""
-    samples = [0]
-
-    def on_pes(k: int, pes: np.ndarray) -> bool:
-        samples[0] += pes.size
-        return samples[0] >= revolutions * loop.info.sectors
-
-    loop.run(on_pes, seconds=1.0 + revolutions * loop.info.sectors / loop.info.fs_hz)
-
-
 def lockstep_run(preset: str, make_compensator, revolutions: int, lookahead: int, seed: int = 0,
                  plant_index: int = 0, on_revolution=None, timeout_s: float = 1800.0,
                  extra: tuple[str, ...] = ()):
@@ -121,7 +103,6 @@ def lockstep_run(preset: str, make_compensator, revolutions: int, lookahead: int
             loop = CompensatorLoop(link, lookahead=lookahead)
             comp = make_compensator(loop.info, loop.lookahead)
             acc = RevolutionAccumulator(loop.info.sectors, window=1)
-            loop.engage(comp, ramp_in=False)
 
             def on_pes(k, pes):
                 for rev, row in acc.feed(k, pes):
@@ -130,6 +111,5 @@ def lockstep_run(preset: str, make_compensator, revolutions: int, lookahead: int
                         on_revolution(rev, row, comp)
                 return len(rows) >= revolutions
 
-            loop.run(on_pes, seconds=timeout_s)
-            loop.disengage()
+            loop.run_engaged(comp, on_pes, seconds=timeout_s, tail_revolutions=0)
     return np.array(rows)

@@ -120,7 +120,6 @@ def _ilc_leg(preset: str, iterations: int, seed: int, plant_index: int, plot: st
             loop = CompensatorLoop(link, lookahead=n)
             acc = RevolutionAccumulator(n, window=1)
             info = loop.info
-            loop.engage(ZeroInjection(info, loop.lookahead, Channel.REF), ramp_in=False)
             ilc = build("ilc", info, loop.lookahead, {"step_size": gamma, "revolutions": revolutions,
                                                       "averaging": averaging}, drive_model)
             switches: list[tuple[int, int]] = [(0, 0)]  # (first sample of a table, its iteration)
@@ -157,8 +156,8 @@ def _ilc_leg(preset: str, iterations: int, seed: int, plant_index: int, plot: st
                     ilc.freeze()
                 return len(labelled.get(state["last"], [])) >= verify_revolutions
 
-            loop.run(on_pes, seconds=600)
-            loop.disengage()
+            loop.run_engaged(ZeroInjection(info, loop.lookahead, Channel.REF), on_pes, seconds=600,
+                             tail_revolutions=0)
     iterations = state["last"]
     # the floor over the same revolutions, and the drive's truth
     end_rev = max(index[iterations]) + 1

@@ -19,7 +19,7 @@ from hil.runtime.loop import CompensatorLoop, LinkFault
 from hil.runtime.priority import raise_priority, restore_priority
 
 from . import progress
-from .harness import cpu_seconds, drive_process, serve_tail
+from .harness import cpu_seconds, drive_process
 
 #: look-ahead of the lockstep run: deeper pipelining between the two processes, same numbers
 LOCKSTEP_REVOLUTIONS = 5
@@ -32,7 +32,6 @@ def _engaged_run(url: str, lookahead: int, revolutions: int | None, seconds: flo
     with Link.open(url) as link:
         loop = CompensatorLoop(link, lookahead=lookahead)
         n = loop.info.sectors
-        loop.engage(ZeroInjection(loop.info, loop.lookahead, Channel.DAC), ramp_in=False)
         done = [0]
         t0 = time.perf_counter()
         t_end = None if seconds is None else t0 + seconds
@@ -47,16 +46,14 @@ def _engaged_run(url: str, lookahead: int, revolutions: int | None, seconds: flo
         fault = None
         cpu, drive_cpu = time.process_time(), cpu_seconds(drive_pid)
         try:
-            loop.run(on_pes, seconds=None if seconds is None else seconds + 5)
+            loop.run_engaged(ZeroInjection(loop.info, loop.lookahead, Channel.DAC), on_pes,
+                             seconds=None if seconds is None else seconds + 5)
         except LinkFault as exc:  # reported, not raised: the figures so far still say what happened
             fault = str(exc)
             _progress(f"link fault after {done[0] // n} revolutions: {fault}")
         wall = time.perf_counter() - t0
         cpu = time.process_time() - cpu
         drive_cpu = None if drive_cpu is None else cpu_seconds(drive_pid) - drive_cpu
-        if fault is None:
-            serve_tail(loop)
-            loop.disengage()
         return {"samples": done[0], "wall_s": wall, "fs_hz": loop.info.fs_hz, "sectors": n,
                 "lookahead": loop.lookahead, "fault": fault, "cpu_share": round(cpu / wall, 3),
                 "drive_cpu_share": None if drive_cpu is None else round(drive_cpu / wall, 3),

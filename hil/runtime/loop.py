@@ -39,6 +39,7 @@ from .priority import tune_interpreter
 from .safety import OutputStage, Ramp, SafetyLimits, injection_counts
 
 INFO_RETRY_S = 0.5  #: INFO_REQUEST is repeated this often while DRIVE_INFO pages are missing
+TAIL_REVOLUTIONS = 3  #: revolutions :meth:`CompensatorLoop.run_engaged` serves after its run
 
 
 class LinkFault(RuntimeError):
@@ -264,6 +265,27 @@ class CompensatorLoop:
         self._lost_before(sample)
         self.pes_next = sample
         return out
+
+    def run_engaged(self, compensator: Compensator, on_pes: Callable[[int, np.ndarray], bool | None],
+                    seconds: float | None = None, tail_revolutions: int = TAIL_REVOLUTIONS) -> dict:
+        """Engage ``compensator`` (no ramp), :meth:`run` until ``on_pes`` says done, serve ``tail_revolutions``
+        more, disengage; returns the counters. A :class:`LinkFault` propagates (no tail, no disengage).
+
+        The tail lets the drive's last DRIVE_STATUS (one a revolution) count every sample served before;
+        disengaging at once would leave a real-time drive without injections, late by its look-ahead.
+        """
+        self.engage(compensator, ramp_in=False)
+        self.run(on_pes, seconds)
+        served = [0]
+
+        def tail(k: int, pes: np.ndarray) -> bool:
+            served[0] += pes.size
+            return served[0] >= tail_revolutions * self.info.sectors
+
+        if tail_revolutions > 0:
+            self.run(tail, seconds=1.0 + tail_revolutions * self.info.sectors / self.info.fs_hz)
+        self.disengage()
+        return self.counters.to_dict()
 
     def run(self, on_pes: Callable[[int, np.ndarray], bool | None], seconds: float | None = None) -> None:
         """Process frames until ``on_pes(first_sample, pes)`` returns True (or ``seconds`` pass).
