@@ -53,7 +53,7 @@ class CommandHandler:
         except OSError as exc:
             return make_reply(svc.state, CommandError("state_dir", "a writable state directory", str(exc)))
         if verb in ("start", "stop", "reset", "load"):
-            svc._resume = None  # the operator's choice, not what ran before a link fault, follows recovery
+            svc.supervisor.resume = None  # the operator's choice, not what ran before a link fault, follows recovery
         return make_reply(svc.state, **(data or {}))
 
     @staticmethod
@@ -105,7 +105,7 @@ class CommandHandler:
         plan = Commissioning(svc.info, svc.loop.lookahead, Budget(**params), amplitude)
         svc.commissioning = plan
         svc.guard = Guard(baseline=svc.guard.baseline)
-        svc._ramp_to(Transition(plan.step, "commissioning", "commission"))
+        svc.ramp_to(Transition(plan.step, "commissioning", "commission"))
         return {"stage": plan.stage, "budget": dict(vars(plan.budget)), "amplitude": amplitude}
 
     def stop(self, params: dict) -> dict:
@@ -114,7 +114,7 @@ class CommandHandler:
             svc.commissioning.abort("stopped by the operator")
             svc.commissioning = None
         svc._try_save()
-        svc._ramp_to(Transition(None, "stopped", None))
+        svc.ramp_to(Transition(None, "stopped", None))
         return {}
 
     def hold(self, params: dict) -> dict:
@@ -124,7 +124,7 @@ class CommandHandler:
             raise CommandError("state", "identifying | learning | adapting", f"cannot hold while {svc.state}")
         comp.freeze(True)
         svc._try_save()
-        svc._set_state("holding")
+        svc.set_state("holding")
         return {}
 
     def resume(self, params: dict) -> dict:
@@ -133,12 +133,12 @@ class CommandHandler:
             raise CommandError("state", "holding", f"cannot resume while {svc.state}")
         comp = svc.loop.compensator
         comp.freeze(False)
-        svc._set_state(svc._running_state(comp))
+        svc.set_state(svc._running_state(comp))
         return {}
 
     def reset(self, params: dict) -> dict:
         svc = self.service
-        svc._ramp_to(Transition(None, "idle", None))
+        svc.ramp_to(Transition(None, "idle", None))
         svc.status.alarm = None
         return {}
 
@@ -164,5 +164,5 @@ class CommandHandler:
         comp = registry.build(method, svc.info, svc.loop.lookahead, svc.status.params
                               if method == svc.status.method else {}, svc.model)
         comp.restore(state)
-        svc._ramp_to(Transition(comp, svc._running_state(comp), method))
+        svc.ramp_to(Transition(comp, svc._running_state(comp), method))
         return {"method": method}
