@@ -95,7 +95,7 @@ def _busload(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    from hil.bench.report import report_main
+    from hil.report import report_main
 
     for path in report_main(args.run, args.out):
         print(path)

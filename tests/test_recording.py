@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from hil.bench.harness import readline
-from hil.bench.report import report_main
 from hil.core import Channel, DriveInfo
+from hil.report import report_main
 from hil.runtime import recording
 from hil.runtime.recording import Recorder, load_run
 

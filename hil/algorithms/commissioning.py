@@ -2,23 +2,12 @@
 
 With the compensator's injection at zero it records a baseline (RRO per sector, the NRRO floor from
 the revolution-to-revolution spread, non-synchronous lines), then measures ``R`` (DAC channel) and
-``S`` (REF channel) with the ``+x / -x`` multisines of :mod:`.identification`: at the rotation
-harmonics (the validation data: a first shaped pass, its refinement, then the lines still above the
-line error measured again alone, all pooled by inverse variance) and on a grid four times finer (the fit
-data), and fits a pole-zero model of each path (:func:`hil.model.rational.fit_path`). As Graham & de Callafon
-measured S, Shahsavari et al. identified the secondary path and Pérez-Arancibia et al. designed
-from an identified model, every design here starts from this measurement, not from a preset.
-
-PES budget (ours): each excitation is sized from what the drive answered to a smaller one, so
-that the excitation's PES has ``sigma_x = sqrt(ratio_used^2 - 1) x`` the baseline's sigma
-(``ratio_used`` = 30 % of the way to the budget's 3-sigma ratio, which leaves room for the NRRO's spread
-from one budget window to the next; where the wire's resolution allows nothing smaller, up to 60 %)
-and its peak plus the baseline's stays below 3/4 of the budget's ``|PES|``; the uncertainty target
-is then met by averaging more periods (amplitude traded for time). A budget window (the last
-revolutions of at least 1024 samples) beyond the budget aborts commissioning at once (zero
-injection). The plan is a pure
-object: the runtime runs :attr:`Commissioning.step` (one compensator on one channel) until it is
-``done`` and calls :meth:`Commissioning.advance`, re-engaging when the channel changes.
+``S`` (REF channel) with the ``+x / -x`` multisines of :mod:`.identification`, at the rotation harmonics
+(validation data) and on a grid four times finer (fit data), and fits a pole-zero model of each path
+(:func:`hil.model.rational.fit_path`). Every excitation is sized to the PES budget from what the drive
+answered to a smaller one; amplitude is traded for averaging time (``docs/commissioning.md``). The plan
+is a pure object: the runtime runs :attr:`Commissioning.step` (one compensator on one channel) until it
+is ``done`` and calls :meth:`Commissioning.advance`, re-engaging when the channel changes.
 """
 
 from __future__ import annotations

@@ -2,23 +2,9 @@
 
 Each returns the constructor arguments of its compensator (operator parameters override them in
 :func:`hil.algorithms.registry.build`). Used alike by ``hil run`` and by the benches; every figure
-comes from the model file (what the drive measured), none from a preset. Our choices:
-
-- ILC (Graham & de Callafon 2006): the learning filter from the measured ``S`` with its uncertainty
-  (eqs. 15, 17-18, robust check 22/24); learning stops once the averaged PES's RRO is within twice
-  the noise an ``M``-revolution average keeps of the commissioned floor, ``2 floor / sqrt(M)``.
-- MFX-LMS (Shahsavari et al. 2014): the harmonics whose RRO stands above the baseline's noise
-  (:func:`.spectrum.rro_harmonics`); ``R`` at the harmonics measured (Remark 2, eqs. 7-9); the
-  step-size law's ``V^d = (0.95 floor / 3)^2`` and ``rho = mu_ub / (2 V^d)`` (so ``mu = mu_ub`` above
-  ``3 V^d``), ``V^h`` over 8 revolutions; step weights ``min(1, 1 / u_h)`` from the measured
-  uncertainty ``u_h`` of ``R`` and its sensitivity to a 2 % shift of the frequency axis (a resonance
-  moving between drives or with temperature); the harmonics at full weight start at once, the
-  others after the paper's initialisation period (eq. 18).
-- ARC (Pérez-Arancibia et al.): the internal model from the rotation period and the detected lines
-  (or the operator's frequencies), ``K_o`` from the fitted ``R``, ``Q`` by inverse QR-RLS; the
-  margins of the loop on the fitted model and on its uncertainty corners (:mod:`.margins`) are
-  checked before it engages (the auto learning gains lowered until they meet the floor, else the
-  design is refused with the margins) and kept above the floor while ``Q`` adapts.
+comes from the model file (what the drive measured), none from a preset. The choices, method by method
+(the ILC's stop rule, MFX-LMS's harmonics, ``V^d`` and step weights, ARC's periods, ``K_o`` and margin
+ladder), are in ``docs/ilc.md``, ``docs/mfxlms.md``, ``docs/arc.md`` and ``docs/commissioning.md``.
 """
 
 from __future__ import annotations
