@@ -515,24 +515,59 @@ def test_auto_design_narrows_the_rotation_q_when_lower_gains_are_not_enough():
         registry.build("arc", info, info.sectors, {"margin_floor": [1.48, 31.5]}, truth)
 
 
-def test_compiled_core_equals_the_numpy_reference(model, info, short):
-    """The compensator with the compiled inverse QR-RLS against the numpy one: the same injections to rounding
-    (unrounded output: the wire's rounding could turn a 1e-15 difference into one step)."""
+def _injections(comp, pes, blocks):
+    comp.prime(0)
+    out, i = [], 0
+    for b in blocks:
+        out.append(comp.process(i, pes[i:i + b]).values)
+        i += b
+    return np.concatenate(out)
+
+
+@pytest.mark.parametrize("adapt", ["none", "lms"])
+def test_compiled_signal_path_equals_the_numpy_reference(info, short, adapt):
+    """The compiled signal path (hil.algorithms.arc_core) against the reference (repetitive_filters): the
+    estimator, K_o, D, K(Q) with a fixed non-zero Q, and with NLMS the regressor, error and updates; blocks of
+    1-40 samples, unrounded output (the wire's rounding could turn a 1e-15 difference into one step)."""
+    rng = np.random.default_rng(5)
+    pes = 0.02 * rng.standard_normal(6000)
+    blocks = rng.integers(1, 41, 400)
+    blocks = blocks[np.cumsum(blocks) <= pes.size]
+    theta = 1e-3 * rng.standard_normal(17)
+    outs = []
+    for core in ("numpy", "compiled"):
+        comp = ArcCompensator(info, 5, short, periods=PERIODS, adapt=adapt, n_q=16, shaping=None, core=core)
+        comp.theta = theta.copy()
+        outs.append((_injections(comp, pes, blocks), comp.theta, comp._w_power))
+    (ref, ref_theta, ref_w), (got, got_theta, got_w) = outs
+    peak = np.max(np.abs(ref))
+    assert peak > 1e-3  # the comparison is not of zeros
+    assert np.max(np.abs(got - ref)) < 1e-11 * peak  # measured 8e-15 (none), 2e-13 (NLMS)
+    assert np.max(np.abs(got_theta - ref_theta)) < 1e-11 * np.max(np.abs(ref_theta))
+    assert got_w == pytest.approx(ref_w, rel=1e-12)
+
+
+def test_compiled_core_equals_the_numpy_reference_as_closely_as_its_conditioning_allows(info, short):
+    """With inverse QR-RLS (N_Q = 64) the compiled compensator against the numpy one. The regressor
+    G_hat D w_hat is so coloured that the weights' poorly excited directions carry any rounding on: the
+    reference itself moves by 1.7e-5 of its peak when its PES is perturbed by 1e-15 (relative), so that
+    spread, measured here, is the yardstick (the compiled one differed by 3.5e-5, about twice it)."""
     rng = np.random.default_rng(11)
     pes = 0.02 * rng.standard_normal(4000)
-    comps = [ArcCompensator(info, 5, short, periods=PERIODS, adapt="qrrls", n_q=64, shaping=None, core=c)
-             for c in ("numpy", "compiled")]
-    outs = []
-    for comp in comps:
-        comp.prime(0)
-        outs.append(np.concatenate([comp.process(i, pes[i:i + 40]).values for i in range(0, pes.size, 40)]))
-    peak = np.max(np.abs(outs[0]))
+    blocks = [40] * 100
+
+    def run(core, p):
+        comp = ArcCompensator(info, 5, short, periods=PERIODS, adapt="qrrls", n_q=64, shaping=None, core=core)
+        return _injections(comp, p, blocks), comp.theta
+
+    ref, ref_theta = run("numpy", pes)
+    spread = np.max(np.abs(run("numpy", pes * (1 + 1e-15 * rng.standard_normal(pes.size)))[0] - ref))
+    got, got_theta = run("compiled", pes)
+    peak = np.max(np.abs(ref))
     assert peak > 1e-4  # Q adapted: the comparison is not of zeros
-    # the row updates agree to rounding (test_adaptive_filters); the regressor G_hat D w_hat is so coloured
-    # that the weights' poorly excited directions carry those differences on: measured 2.9e-9 of the peak
-    # (output) and 2.7e-10 (theta)
-    assert np.max(np.abs(outs[1] - outs[0])) < 1e-8 * peak
-    assert np.max(np.abs(comps[1].theta - comps[0].theta)) < 1e-8 * np.max(np.abs(comps[0].theta))
+    assert 0 < spread < 1e-3 * peak
+    assert np.max(np.abs(got - ref)) < 10 * spread
+    assert np.max(np.abs(got_theta - ref_theta)) < 1e-3 * np.max(np.abs(ref_theta))
 
 
 def _shaped_reference(v, dither, c, past, lsb, top):

@@ -215,6 +215,8 @@ def _qrrls_rows(sqrt_p: np.ndarray, forgetting: float, x: np.ndarray, e: np.ndar
     a = np.empty(n)
     t = np.empty(n + 1)
     gain = np.empty(n)
+    ratio = np.empty(n)
+    coef = np.empty(n)
     for r in range(x.shape[0]):
         for i in range(n):
             for j in range(n):
@@ -225,11 +227,14 @@ def _qrrls_rows(sqrt_p: np.ndarray, forgetting: float, x: np.ndarray, e: np.ndar
         for j in range(n - 1, -1, -1):
             c += a[j] * a[j]
             t[j] = np.sqrt(1.0 + c)
+        for j in range(n):  # the same quotients the inner loop used, computed once per column
+            ratio[j] = t[j + 1] / t[j]
+            coef[j] = a[j] / (t[j] * t[j + 1])
         for i in range(n):
             s_next = 0.0
             for j in range(n - 1, -1, -1):
                 s_j = s_next + b[i, j] * a[j]
-                sqrt_p[i, j] = b[i, j] * (t[j + 1] / t[j]) - s_next * (a[j] / (t[j] * t[j + 1]))
+                sqrt_p[i, j] = b[i, j] * ratio[j] - s_next * coef[j]
                 s_next = s_j
             gain[i] = s_next / t[0] ** 2
         prior = np.dot(dw, x[r])

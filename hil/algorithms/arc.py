@@ -26,6 +26,7 @@ from hil.core import Channel, DriveInfo, ParameterError
 from hil.model.response import FrequencyResponse
 
 from .adaptive_filters import InverseQrRls, Nlms
+from .arc_core import ArcSignals
 from .base import Compensator, Injection
 from .dsp import Ring, ShapedQuantiser, noise_shaping_filter
 from .margins import MARGIN_FLOOR, LoopFamily, MarginGuard, checked_floor
@@ -139,7 +140,8 @@ class ArcCompensator(Compensator):
         first, :func:`~.margins.uncertainty_corners`), or None: no margin check or guard
     margin_floor : ``(gain margin dB, phase margin deg)`` the loop must exceed on every model
     margin_check_revolutions : revolutions between admissions of the adapted ``Q`` (integer >= 1)
-    core : the inverse QR-RLS's row loop, ``"compiled"`` (numba) or ``"numpy"`` (the reference)
+    core : ``"compiled"``: the signal path (:mod:`.arc_core`) and the inverse QR-RLS's row loop in numba;
+        ``"numpy"``: the reference (:mod:`.repetitive_filters`, numpy), equal to rounding
     """
 
     channel = Channel.DAC
@@ -226,6 +228,11 @@ class ArcCompensator(Compensator):
         self.limit = info.full_scale(Channel.DAC)
         self._quantiser = None if shaping is None else ShapedQuantiser(
             info.dac_lsb, noise_shaping_filter(plant, int(shaping)), self.limit)
+        if core not in ("compiled", "numpy"):
+            raise ParameterError("core", core, "'compiled' or 'numpy'")
+        self._signals = None if core == "numpy" else ArcSignals(self.design, plant, taps, c, self.limit,
+                                                                   self._quantiser)
+        self._phi, self._error = np.empty((c, taps)), np.empty(c)  # the compiled path's chunk rows
         self.saturations = 0
         self.clipped = 0
         self._next: int | None = None
@@ -302,7 +309,7 @@ class ArcCompensator(Compensator):
     # ------------------------------------------------------------------ state
     def _reset_signals(self) -> None:
         for part in (self._k_o, self._d, self._g_est, self._g_rep, self._g_reg, self._dw, self._psi,
-                     self._quantiser):
+                     self._quantiser, self._signals):
             if part is not None:
                 part.reset()
 
@@ -367,6 +374,22 @@ class ArcCompensator(Compensator):
         return Injection(self.channel, first_sample + self.lookahead, out)
 
     def _chunk(self, y: np.ndarray) -> np.ndarray:
+        if self._signals is None:
+            return self._chunk_reference(y)
+        n = y.size
+        phi, error = self._phi[:n], self._error[:n]
+        v = self._signals.chunk(y, self.theta, None if self.filter is None else self.filter.weights, phi, error)
+        w2, psi2, e2, clipped = self._signals.sums
+        self.clipped += int(clipped)
+        self._w_power += 0.01 * (w2 / n - self._w_power)
+        if self.filter is not None:
+            self._psi_power += 0.01 * (psi2 / n - self._psi_power)
+            self._error_power += 0.01 * (e2 / n - self._error_power)
+            self._update(phi, error, n)
+        return v
+
+    def _chunk_reference(self, y: np.ndarray) -> np.ndarray:
+        """:meth:`_chunk` in numpy, on :mod:`.repetitive_filters` (the compiled path is tested against it)."""
         n, taps = y.size, self.n_q + 1
         w_hat = y - self._g_est.output(n)  # estimator, Fig. 3
         v_o = -self._k_o.step(w_hat)
@@ -390,21 +413,26 @@ class ArcCompensator(Compensator):
             self._psi.push(psi)
             phi = self._psi.window(start, n, taps)
             self._psi_power += 0.01 * (float(np.mean(psi * psi)) - self._psi_power)
-            error = desired - phi @ (self.theta if self.filter is None else self.filter.weights)
+            error = desired - phi @ self.filter.weights
             self._error_power += 0.01 * (float(np.mean(error * error)) - self._error_power)
-            if not self.frozen and np.all(np.isfinite(error)):
-                rows = slice(None) if self.rows_per_update is None else slice(-self.rows_per_update, None)
-                if isinstance(self.filter, InverseQrRls):
-                    self.filter.update(phi[rows], error[rows], self._rls_scale)
-                    if self._penalty is not None:
-                        self._penalty_rows_due += phi[rows].shape[0]
-                        if self._penalty_rows_due >= PENALTY_ROWS:
-                            self._penalise(self._penalty_rows_due)
-                            self._penalty_rows_due = 0
-                else:
-                    self.filter.update(phi[rows], error[rows])
-                self._adapted(n)
+            self._update(phi, error, n)
         return v
+
+    def _update(self, phi: np.ndarray, error: np.ndarray, n: int) -> None:
+        """The adaptive filter's update from the chunk's regressor rows (eq. 28), then :meth:`_adapted`."""
+        if self.frozen or not np.all(np.isfinite(error)):
+            return
+        rows = slice(None) if self.rows_per_update is None else slice(-self.rows_per_update, None)
+        if isinstance(self.filter, InverseQrRls):
+            self.filter.update(phi[rows], error[rows], self._rls_scale)
+            if self._penalty is not None:
+                self._penalty_rows_due += phi[rows].shape[0]
+                if self._penalty_rows_due >= PENALTY_ROWS:
+                    self._penalise(self._penalty_rows_due)
+                    self._penalty_rows_due = 0
+        else:
+            self.filter.update(phi[rows], error[rows])
+        self._adapted(n)
 
     def _adapted(self, samples: int) -> None:
         """After an update: bound the filter's estimate and apply it, or (guarded) admit it over revolutions.
