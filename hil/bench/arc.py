@@ -133,11 +133,10 @@ def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_p
             # tripped the drive's watchdog before the first block; a new loop reads DRIVE_INFO past it
             loop = CompensatorLoop(link, lookahead=lookahead)
             acc = RevolutionAccumulator(loop.info.sectors, window=1)
-            rows, samples = [], [0]
+            rows = []
             t_end = time.perf_counter() + seconds
 
             def on_pes(k, pes):
-                samples[0] += pes.size
                 rows.extend(row for _, row in acc.feed(k, pes))
                 return time.perf_counter() >= t_end
 
@@ -145,12 +144,13 @@ def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_p
         finally:
             link.close()
             restore_priority()
-    late = counters.get("drive_late", 0)
+    late, served = counters.get("drive_late", 0), counters["computed_samples"]  # both with the tail
     split = {k: v for k, v in counters.items() if k.endswith("_us_per_sample") or k.startswith("turnaround_us")}
-    return {"lookahead_samples": loop.lookahead, "seconds": seconds, "scheduling": sched, "samples": samples[0],
-            "on_time_fraction": round(1 - late / max(samples[0], 1), 6), "late_samples": late,
+    return {"lookahead_samples": loop.lookahead, "seconds": seconds, "scheduling": sched, "samples": served,
+            "on_time_fraction": round(1 - late / max(served, 1), 6), "late_samples": late,
             "lost": counters["pes_lost"] + counters.get("drive_lost", 0),
-            "pes_3sigma_pct": _three_sigma(np.array(rows), min(200, len(rows) // 2)) if rows else None,
+            **({k: round(v, 4) for k, v in pes_stats(np.array(rows)[-min(200, len(rows) // 2):]).items()
+                if k in ("pes_3sigma_pct", "max_abs_pes_pct")} if len(rows) > 1 else {"pes_3sigma_pct": None}),
             **split, "compensator": comp}
 
 

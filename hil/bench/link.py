@@ -78,7 +78,7 @@ def bench_link(preset: str = "graham2006", seconds: float = 60.0, revolutions: i
         sched = raise_priority(rt_priority)
         rt = _engaged_run(url, realtime_lookahead, None, seconds, proc.pid)
         restore_priority()
-    late = rt.get("drive_late", 0)
+    late = rt.get("drive_late", 0)  # counted over every sample served, the tail's too
     fs = lock["fs_hz"]
     fd = choose_layout(fs, n)
     split = [f"{stage}_us_per_sample" for stage in ("receive_cpu", "place", "compute", "output", "send")]
@@ -92,7 +92,7 @@ def bench_link(preset: str = "graham2006", seconds: float = 60.0, revolutions: i
         "lockstep_lost": lock["pes_lost"] + lock.get("drive_lost", 0),
         "lockstep_fault": lock["fault"],
         "realtime_seconds": round(rt["wall_s"], 1),
-        "realtime_on_time_fraction": round(1 - late / max(rt["samples"], 1), 6),
+        "realtime_on_time_fraction": round(1 - late / max(rt["computed_samples"], 1), 6),
         "realtime_late_samples": late,
         "realtime_lost": rt["pes_lost"] + rt.get("drive_lost", 0),
         "realtime_fault": rt["fault"],

@@ -68,5 +68,6 @@ class LoopCounters:
                 "pes_reordered": self.pes_reordered, "pes_stalls": self.pes_stalls,
                 "drive_rejected_revolutions": self.drive_rejected_revolutions,
                 "drive_saturated_revolutions": self.drive_saturated_revolutions,
-                "sent_batches": self.sent_batches, "clamped": self.clamped, "late": self.late, **per_sample,
+                "sent_batches": self.sent_batches, "clamped": self.clamped, "late": self.late,
+                "computed_samples": self.computed_samples, **per_sample,
                 **turnaround, "turnaround_us_max": round(1e6 * self.turnaround.max_s, 1), **self.drive_status}

@@ -350,7 +350,7 @@ class Service:
                 self.commissioning.abort(why)
                 self.commissioning = None
                 self.fault(f"commissioning stopped: {why}")
-        self.supervisor.divergence(one / 100.0, comp)
+        self.supervisor.divergence(pes, comp)
         self._autosave(comp)
 
     def _autosave(self, comp: Compensator | None) -> None:

@@ -22,16 +22,17 @@ class Transition:
 
 @dataclass
 class Guard:
-    """Divergence guard: PES 3-sigma of a revolution above ``factor`` x the baseline.
+    """Divergence guard: a revolution's PES level, ``3 RMS``, above ``factor`` x the baseline's.
 
-    Parameters are "good" while the PES 3-sigma is at most the baseline and within ``margin`` of
-    the best revolution since the method started (a slow divergence is not yet above the baseline).
+    ``3 RMS`` and not ``3 std``: a loop driven unstable rails the PES at the drive's ADC full scale, a
+    constant with no spread. Parameters are "good" while the level is at most the baseline and within
+    ``margin`` of the best revolution since the method started (a slow divergence is not yet above it).
     """
 
     factor: float = 2.5
     margin: float = 1.25
-    baseline: float | None = None  # PES 3-sigma [track] before the method started
-    best: float | None = None  # lowest PES 3-sigma of a revolution since the method started
+    baseline: float | None = None  # PES 3 RMS [track] before the method started
+    best: float | None = None  # lowest PES 3 RMS of a revolution since the method started
     good: dict | None = None  # last parameters taken while the PES was good
 
 

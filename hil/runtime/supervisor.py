@@ -24,6 +24,7 @@ from collections import deque
 from typing import TYPE_CHECKING
 
 import can
+import numpy as np
 
 from hil.algorithms.base import Compensator, ZeroInjection
 from hil.algorithms.stats import RevolutionAccumulator
@@ -54,22 +55,25 @@ class Supervisor:
         self.own_link = False  # the loop's link was opened by reconnecting (closed by the service)
 
     # ---- the method --------------------------------------------------------------------------
-    def divergence(self, pes_3sigma: float, comp: Compensator | None) -> None:
-        """Track the baseline while idle; while a method runs, fault on divergence or its own alarm."""
+    def divergence(self, pes: np.ndarray, comp: Compensator | None) -> None:
+        """Track the baseline while idle; while a method runs, fault on divergence or its own alarm.
+
+        ``pes``: one revolution [track], judged by ``3 RMS`` (:class:`~.states.Guard`)."""
         svc, g = self.svc, self.guard
+        level = 3.0 * float(np.sqrt(np.mean(np.square(pes))))
         if svc.state in ("idle", "stopped"):
-            g.baseline = pes_3sigma if g.baseline is None else 0.9 * g.baseline + 0.1 * pes_3sigma
+            g.baseline = level if g.baseline is None else 0.9 * g.baseline + 0.1 * level
             return
         if svc.state not in ("learning", "adapting") or g.baseline is None or comp is None:  # not identifying
             return
         if self.quality_frozen:  # late or lost samples: the PES judges the link (adaptation is frozen), not the method
             return
-        if pes_3sigma > g.factor * g.baseline:
-            svc.fault(f"divergence: PES 3-sigma {100 * pes_3sigma:.2f} % > {g.factor} x baseline "
+        if level > g.factor * g.baseline:
+            svc.fault(f"divergence: PES 3 RMS {100 * level:.2f} % > {g.factor} x baseline "
                       f"{100 * g.baseline:.2f} %; last good parameters restored")
         else:
-            g.best = pes_3sigma if g.best is None else min(g.best, pes_3sigma)
-            if pes_3sigma <= min(g.baseline, g.margin * g.best) and svc.status.revolution % 8 == 0:
+            g.best = level if g.best is None else min(g.best, level)
+            if level <= min(g.baseline, g.margin * g.best) and svc.status.revolution % 8 == 0:
                 g.good = comp.snapshot()
         internal_fault = comp.internals().get("fault") if hasattr(comp, "internals") else None
         if internal_fault:

@@ -1,0 +1,54 @@
+"""The supervisor's divergence guard (hil.runtime.supervisor), on a stand-in service: the numbers are the
+guard's own rule (states.Guard: 3 RMS of a revolution against factor x the baseline's)."""
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from hil.algorithms.stats import three_sigma_pct
+from hil.runtime.supervisor import Supervisor
+
+
+class _Service(SimpleNamespace):
+    def __init__(self, state: str):
+        super().__init__(state=state, status=SimpleNamespace(revolution=8, method="arc"), faults=[])
+
+    def fault(self, why: str) -> None:
+        self.faults.append(why)
+
+
+class _Method:
+    def snapshot(self) -> dict:
+        return {"theta": [0.0]}
+
+    def internals(self) -> dict:
+        return {}
+
+
+def _guarded(baseline_pes: np.ndarray) -> tuple[Supervisor, _Service]:
+    svc = _Service("idle")
+    sup = Supervisor(svc)
+    for _ in range(40):
+        sup.divergence(baseline_pes, None)  # idle: the baseline is tracked
+    svc.state = "adapting"
+    return sup, svc
+
+
+def test_a_railed_pes_is_divergence_though_it_has_no_spread():
+    rng = np.random.default_rng(1)
+    baseline = 0.02 * rng.standard_normal(120)
+    sup, svc = _guarded(baseline)
+    assert abs(sup.guard.baseline - 3 * np.sqrt(np.mean(baseline ** 2))) < 1e-12  # a constant level: itself
+    railed = np.full(120, 2047 / 4096)  # a loop driven unstable: the PES held at the ADC's full scale
+    assert three_sigma_pct(railed) == 0.0  # what a 3-sigma guard would have seen
+    sup.divergence(railed, _Method())
+    assert len(svc.faults) == 1 and svc.faults[0].startswith("divergence: PES 3 RMS 149.93 %")  # 3 x 2047/4096
+
+
+def test_pes_at_the_baseline_is_not_divergence_and_keeps_good_parameters():
+    rng = np.random.default_rng(2)
+    sup, svc = _guarded(0.02 * rng.standard_normal(120))
+    sup.divergence(0.015 * rng.standard_normal(120), _Method())  # better than the baseline
+    assert svc.faults == [] and sup.guard.good == {"theta": [0.0]}
+    sup.divergence(0.02 * 2.4 * rng.standard_normal(120) * 0.9, _Method())  # within factor 2.5
+    assert svc.faults == []
