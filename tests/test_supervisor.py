@@ -52,3 +52,66 @@ def test_pes_at_the_baseline_is_not_divergence_and_keeps_good_parameters():
     assert svc.faults == [] and sup.guard.good == {"theta": [0.0]}
     sup.divergence(0.02 * 2.4 * rng.standard_normal(120) * 0.9, _Method())  # within factor 2.5
     assert svc.faults == []
+
+
+class _Loop(SimpleNamespace):
+    pass
+
+
+class _LinkService(_Service):
+    """Enough of a service for the supervisor's link side: its counters, policy, transitions and alarms."""
+
+    def __init__(self, compensator):
+        super().__init__("adapting")
+        from hil.runtime.states import FaultPolicy
+
+        self.policy = FaultPolicy()
+        self.info = SimpleNamespace(sectors=100)
+        self.loop = _Loop(counters=SimpleNamespace(drive_status={"drive_late": 0}), compensator=compensator)
+        self.transition, self.ramps, self.alarms = None, [], []
+
+    def ramp_to(self, t) -> None:
+        self.ramps.append(t)
+
+    def set_state(self, state: str, alarm: str | None = None) -> None:
+        self.state, self.alarms = state, self.alarms + [alarm]
+
+    def emit(self, kind: str, msg: dict) -> None:
+        self.alarms.append(msg)
+
+
+class _Feedback(_Method):
+    feedback = True
+
+    def restore(self, state: dict) -> None:
+        self.restored = state
+
+
+def _revolutions(sup, svc, late_per_revolution):
+    for late in late_per_revolution:
+        svc.loop.counters.drive_status["drive_late"] += late
+        sup.punctuality()
+
+
+def test_a_feedback_method_with_late_injections_is_ramped_out_and_back_in():
+    """FaultPolicy: more than late_fraction (1 %) of a revolution's 100 samples late ramps it out; back in after
+    status_revolutions (8) revolutions with none late, restored from its snapshot."""
+    comp = _Feedback()
+    svc = _LinkService(comp)
+    sup = Supervisor(svc)
+    _revolutions(sup, svc, [0, 1, 0])  # one late sample: within 1 %
+    assert sup.link == "up" and svc.ramps == []
+    _revolutions(sup, svc, [5])
+    assert sup.link == "late" and svc.state == "fault" and "5 injection samples late" in svc.alarms[-1]
+    assert svc.ramps[-1].compensator is None  # ramped to zero
+    _revolutions(sup, svc, [0] * 7 + [2] + [0] * 7)  # a late sample restarts the count
+    assert sup.link == "late"
+    _revolutions(sup, svc, [0])
+    assert sup.link == "up" and svc.ramps[-1].compensator is comp and comp.restored == {"theta": [0.0]}
+
+
+def test_late_injections_of_a_feedforward_method_are_left_to_the_data_quality_freeze():
+    svc = _LinkService(_Method())  # feedback False: an ILC table or MFX-LMS regressor does not answer the PES
+    sup = Supervisor(svc)
+    _revolutions(sup, svc, [50, 50])
+    assert sup.link == "up" and svc.ramps == []

@@ -146,6 +146,7 @@ class ArcCompensator(Compensator):
 
     channel = Channel.DAC
     name = "arc"
+    feedback = True
 
     def __init__(self, info: DriveInfo, lookahead: int, plant: Any, periods: Sequence[int] | None = None,
                  gammas: str | Sequence[float] = "auto", q: Any = "auto", cancel_radius: float = 0.95,

@@ -42,6 +42,9 @@ class Compensator(ABC):
     channel: Channel = Channel.DAC
     #: method name used in commands and telemetry
     name: str = ""
+    #: its injection answers the PES it is given (a feedback loop around the drive's, designed with the
+    #: look-ahead in its plant): late injections then cost it phase, and the runtime ramps it out
+    feedback: bool = False
 
     def __init__(self, info: DriveInfo, lookahead: int):
         if lookahead < 0:

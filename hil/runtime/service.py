@@ -351,6 +351,7 @@ class Service:
                 self.commissioning = None
                 self.fault(f"commissioning stopped: {why}")
         self.supervisor.divergence(pes, comp)
+        self.supervisor.punctuality()
         self._autosave(comp)
 
     def _autosave(self, comp: Compensator | None) -> None:

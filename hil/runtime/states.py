@@ -48,18 +48,24 @@ class FaultPolicy:
         watchdog (1 s, then a one-revolution ramp), so the drive is at zero before it is engaged again
     autosave_revolutions : while a method runs, save its learned state when it changed, at most once
         every this many revolutions, ``>= 0`` (0: only on stop, hold and close)
+    late_fraction : a feedback method (``Compensator.feedback``) whose injections the drive reports late
+        on more than this fraction of a revolution's samples is ramped out (its design assumed they arrive
+        within the look-ahead; late, the loop loses phase), and back in after ``status_revolutions``
+        revolutions without a late sample; ``[0, 1]``
     """
 
     timeout_s: float = 1.0
     status_revolutions: int = 8
     retry_s: float = 1.5
     autosave_revolutions: int = 8
+    late_fraction: float = 0.01
 
     def __post_init__(self):
         for name, ok, allowed in (("timeout_s", self.timeout_s > 0, "> 0 s"),
                                   ("status_revolutions", self.status_revolutions >= 2, ">= 2 revolutions"),
                                   ("retry_s", self.retry_s >= 0, ">= 0 s"),
-                                  ("autosave_revolutions", self.autosave_revolutions >= 0, ">= 0 revolutions")):
+                                  ("autosave_revolutions", self.autosave_revolutions >= 0, ">= 0 revolutions"),
+                                  ("late_fraction", 0 <= self.late_fraction <= 1, "[0, 1] of a revolution")):
             if not ok:
                 raise ParameterError(name, getattr(self, name), allowed)
 

@@ -14,7 +14,10 @@ snapshot (learning goes on; nothing is learned again). No DRIVE_STATUS (the driv
 ``status_revolutions`` while PES still flows ramps the injection to zero through the data path; it ramps
 back in when the heartbeat returns. Adaptation is frozen while the data is bad: from any lost, dropped or
 rejected frame, or injection the drive reports lost or late (it then held the last value: the PES does not
-answer what was sent), until one whole revolution of PES has been clean.
+answer what was sent), until one whole revolution of PES has been clean. A feedback method whose
+injections the drive reports late on more than ``late_fraction`` of a revolution is ramped out (late, its
+loop loses phase: ARC at a look-ahead of 40 samples on a host that could not keep up, 18 % late, drove the
+PES to 124 % of track 3 sigma) and back in after ``status_revolutions`` on time.
 """
 
 from __future__ import annotations
@@ -49,10 +52,14 @@ class Supervisor:
         self.quality_frozen = False
         self._anomalies = 0  # data anomalies counted so far (lost, dropped, rejected; the drive's lost, late)
         self._clean_from = 0  # first sample after the last anomaly
-        self.link = "up"  # "up", "heartbeat" (no DRIVE_STATUS, PES flowing), "down" (reconnecting)
+        #: "up", "heartbeat" (no DRIVE_STATUS, PES flowing), "late" (a feedback method's injections late),
+        #: "down" (reconnecting)
+        self.link = "up"
         self.resume: tuple[Transition, dict | None] | None = None  # what ran before a link fault, its snapshot
         self._retry_at = 0.0
         self.own_link = False  # the loop's link was opened by reconnecting (closed by the service)
+        self._late_seen = 0  # the drive's late count at the last revolution
+        self._on_time = 0  # revolutions without a late sample since a feedback method was ramped out for it
 
     # ---- the method --------------------------------------------------------------------------
     def divergence(self, pes: np.ndarray, comp: Compensator | None) -> None:
@@ -107,6 +114,25 @@ class Supervisor:
         elif self.link == "heartbeat" and age <= svc.info.sectors:
             self.link = "up"
             self.recovered()
+
+    def punctuality(self) -> None:
+        """Once a revolution: a feedback method whose injections came late is ramped out, and back in once they
+        are on time again (:attr:`~.states.FaultPolicy.late_fraction`)."""
+        svc = self.svc
+        late = svc.loop.counters.drive_status.get("drive_late", 0)
+        new, self._late_seen = late - self._late_seen, late
+        limit = svc.policy.late_fraction * svc.info.sectors
+        if self.link == "up" and new > limit and getattr(svc.loop.compensator, "feedback", False) \
+                and svc.state in RUNNING:
+            self.lost(f"{new} injection samples late in the last revolution (more than {limit:g}): the feedback "
+                      "design assumes each arrives within its look-ahead; ramped out until they are on time")
+            self.link, self._on_time = "late", 0
+            svc.ramp_to(Transition(None, "fault", svc.status.method))
+        elif self.link == "late":
+            self._on_time = self._on_time + 1 if new == 0 else 0
+            if self._on_time >= svc.policy.status_revolutions:
+                self.link = "up"
+                self.recovered()
 
     def down(self, why: str) -> None:
         """The link failed (:class:`LinkFault`): alarm, and reconnect from ``retry_s`` on."""
