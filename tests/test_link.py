@@ -227,3 +227,28 @@ def test_dac_saturation_flag_reaches_the_method():
     for flags in (codec.StatusFlags.DAC_SATURATED, codec.StatusFlags(0), codec.StatusFlags.DAC_SATURATED):
         loop._frame(codec.DriveStatus(state=codec.DriveState.ENGAGED, flags=flags, late=0, lost=0, clamped=0))
     assert told == [1, 1] and loop.counters.drive_saturated_revolutions == 2
+
+
+def test_the_last_revolution_asked_for_is_kept_by_sector_for_a_replay():
+    # what a failed method's Replay repeats: the last value asked for each sector, whatever the block sizes
+    # (the oracle: every sample j written to j mod N in order, the last one kept)
+    from types import SimpleNamespace
+
+    from hil.runtime.safety import OutputStage, Ramp, SafetyLimits
+
+    sent_frames = []
+    loop = CompensatorLoop.__new__(CompensatorLoop)
+    loop.info, loop.batch, loop.fd, loop.channel = SimpleNamespace(sectors=12), 5, False, Channel.DAC
+    loop.counters, loop.on_injection, loop.start, loop.sent = LoopCounters(), None, 7, 0
+    loop.link = SimpleNamespace(send_raw=sent_frames.extend)
+    loop.output = OutputStage(SafetyLimits(100.0, 100.0), 1.0, Ramp(1, gain=1.0))
+    loop._asked = np.zeros(12)
+    want, j = np.zeros(12), 7
+    for size in (5, 30, 10, 15, 5, 20, 25):  # shorter and longer than a revolution, across the wrap
+        values = np.arange(j, j + size, dtype=float)
+        loop._send(values)
+        for v in values:
+            want[int(v) % 12] = v
+        j += size
+        assert loop._asked.tolist() == want.tolist(), size
+    assert len(sent_frames) == (j - 7) // 5  # classic layout: 5 samples a frame

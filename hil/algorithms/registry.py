@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import importlib
 import inspect
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hil.core import DriveInfo, ParameterError
-from hil.model.drive_model import DriveModelFile
 
 from .base import Compensator
+
+if TYPE_CHECKING:
+    from hil.model.drive_model import DriveModelFile
 
 #: method name -> (module, class); imported when first used
 CLASSES = {"ilc": ("hil.algorithms.ilc", "IlcCompensator"), "mfxlms": ("hil.algorithms.mfxlms", "MfxLmsCompensator"),

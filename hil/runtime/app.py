@@ -13,19 +13,16 @@ import sys
 import threading
 import time
 from pathlib import Path
-
-import zenoh
+from typing import TYPE_CHECKING
 
 from hil.algorithms import registry
-from hil.algorithms.commissioning import CommissioningError
-from hil.commands.server import CommandServer
-from hil.model.drive_model import DriveModelFile, ModelFileError
-from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.zenoh_config import add_zenoh_args, config_from_args, stop_on_signals
 
-from .persistence import StateStore
-from .recording import Recorder
-from .service import running_service
+if TYPE_CHECKING:
+    import zenoh
+
+# the service's own imports (the methods' model, python-control, Zenoh's session) are made where a command runs,
+# not where its arguments are declared: a command given bad arguments answers in a second, not in six
 
 
 def add_run_args(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -50,6 +47,14 @@ def add_run_args(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
 @contextlib.contextmanager
 def open_service(args: argparse.Namespace, session: zenoh.Session | None, progress: bool = True):
     """Link, telemetry, commands, state store and recorder around one :class:`Service`."""
+    from hil.commands.server import CommandServer
+    from hil.model.drive_model import DriveModelFile
+    from hil.telemetry.publisher import TelemetryPublisher
+
+    from .persistence import StateStore
+    from .recording import Recorder
+    from .service import running_service
+
     publisher = commands = None
     if session is not None:
         publisher = TelemetryPublisher(session, args.station, args.drive)
@@ -71,6 +76,11 @@ def _plain(v) -> bool:
 
 
 def run_main(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from hil.algorithms.commissioning import CommissioningError
+    from hil.model.drive_model import DriveModelFile, ModelFileError
+
     stop = threading.Event()
     try:
         params = json.loads(args.params)
@@ -124,6 +134,11 @@ def add_commission_args(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 def commission_main(args: argparse.Namespace) -> int:
     """Commission the drive on ``--link`` (no Zenoh needed): baseline, S, R, fits, lines; write the model."""
+    from hil.algorithms.commissioning import CommissioningError
+    from hil.model.drive_model import ModelFileError
+
+    from .service import running_service
+
     try:
         params = json.loads(args.params)
     except json.JSONDecodeError as exc:

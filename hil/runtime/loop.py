@@ -166,10 +166,14 @@ class CompensatorLoop:
     # ---- data path ---------------------------------------------------------------------------
     def _send(self, values: np.ndarray) -> None:
         """Ramp, limit, quantise and send injection values for the next samples in order."""
-        n, p = self.info.sectors, (self.start + self.sent) % self.info.sectors
-        head = min(values.size, n - p)
-        self._asked[p:p + head] = values[:head]
-        self._asked[:values.size - head] = values[head:head + n]
+        n, first = self.info.sectors, self.start + self.sent
+        if values.size >= n:  # a revolution or more (a long prime): its last revolution, placed by sector
+            self._asked = np.roll(values[-n:], (first + values.size - n) % n)
+        else:
+            p = first % n
+            head = min(values.size, n - p)
+            self._asked[p:p + head] = values[:head]
+            self._asked[:values.size - head] = values[head:]
         t0 = time.perf_counter()
         counts, clamped = injection_counts(values, self.output)
         self.counters.clamped += clamped
