@@ -12,86 +12,30 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import warnings
 
 from hil.cli_checks import UsageError, check, check_ctl, check_numbers, check_router, zenoh_message
 
-
-def _print(result: dict, as_json: bool) -> int:
-    if as_json:
-        print(json.dumps(result))
-        return 0
-    for k, v in result.items():
-        if not isinstance(v, (list, dict)):
-            print(f"{k:32s} {v}")
-    for k, v in result.items():
-        if isinstance(v, (list, dict)):
-            print(f"{k}:")
-            for row in (v if isinstance(v, list) else [{kk: vv} for kk, vv in v.items()]):
-                print("  " + json.dumps(row))
-    return 0
-
-
-def _bench_link(args: argparse.Namespace) -> int:
-    from hil.bench.link import bench_link
-
-    return _print(bench_link(args.preset, args.seconds, args.revolutions, args.rt_priority,
-                             args.realtime_lookahead), args.json)
-
-
-def _model_args(p: argparse.ArgumentParser) -> None:
-    from hil.bench.product import MODEL_SOURCES
-
-    p.add_argument("--model", default="commission", choices=MODEL_SOURCES,
-                   help="design from the drive commissioned over the link (default) or from the oracle model")
-    p.add_argument("--no-oracle", action="store_true", help="skip the oracle run beside the commissioned one")
-
-
-def _bench_ilc(args: argparse.Namespace) -> int:
-    from hil.bench.ilc import bench_ilc
-
-    return _print(bench_ilc(args.preset, args.iterations, args.seed, args.plant_index, args.plot, args.gamma,
-                            args.revolutions, args.averaging, args.verify_revolutions, model=args.model,
-                            oracle=not args.no_oracle), args.json)
-
-
-def _bench_arc(args: argparse.Namespace) -> int:
-    from hil.bench.arc import ROWS, bench_arc
-
-    rows = tuple(r for r in (",".join(ROWS) if args.rows == "all" else args.rows or "").split(",") if r)
-    return _print(bench_arc(args.preset, args.seconds, args.lookahead, args.seed, rows,
-                            args.locations, plot=args.plot, realtime_seconds=args.realtime_seconds,
-                            realtime_lookaheads=args.realtime_lookaheads, rt_priority=args.rt_priority,
-                            model=args.model, oracle=not args.no_oracle), args.json)
-
-
-def _bench_mfxlms(args: argparse.Namespace) -> int:
-    from hil.bench.mfxlms import bench_mfxlms
-
-    compare = tuple(a for a in args.compare.split(",") if a)
-    return _print(bench_mfxlms(args.preset, args.plants, args.revolutions, args.harmonics, args.algorithm, compare,
-                               args.seed, plot=args.plot, model=args.model, oracle=not args.no_oracle), args.json)
-
-
-def _bench_telemetry(args: argparse.Namespace) -> int:
-    from hil.bench.telemetry import bench_telemetry
-
-    return _print(bench_telemetry(args.seconds, args.preset), args.json)
-
-
-def _bench_faults(args: argparse.Namespace) -> int:
-    from hil.bench.faults import bench_faults
-
-    return _print(bench_faults(args.seconds, args.soak, args.fuzz), args.json)
+#: ``hil bench NAME``: the module (its ``add_args(parser)`` and ``main(args)``) and its one-line help
+BENCHES = {
+    "link": ("hil.bench.link", "lockstep speed, real-time on-time fraction, bus load"),
+    "ilc": ("hil.bench.ilc", "iterative learning of the DCRS (Graham & de Callafon 2006)"),
+    "arc": ("hil.bench.arc", "multiple-period adaptive-repetitive control (Perez-Arancibia et al.)"),
+    "mfxlms": ("hil.bench.mfxlms", "adaptive repetitive control by modified filtered-x LMS (Shahsavari 2014)"),
+    "telemetry": ("hil.bench.telemetry", "telemetry cost and a slow subscriber's effect on the loop"),
+    "faults": ("hil.bench.faults", "the fault matrix: link, process and model faults, fuzzing, access control"),
+    "commission": ("hil.bench.commission", "commission a drive, score the model against truth"),
+    "methods": ("hil.bench.methods", "every method with its defaults on a commissioned drive"),
+}
 
 
 def _busload(args: argparse.Namespace) -> int:
+    from hil.bench import print_result
     from hil.bench.link import busload_table
 
-    return _print(busload_table(), args.json)
+    return print_result(busload_table(), args.json)
 
 
 def _report(args: argparse.Namespace) -> int:
@@ -102,9 +46,10 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
-def _parser(cmd: str | None = None) -> argparse.ArgumentParser:
+def _parser(cmd: str | None = None, bench: str | None = None) -> argparse.ArgumentParser:
     """The command line; ``cmd`` given: only that subcommand's options are built (and its modules imported:
-    ``hil run`` needs the algorithms, ``hil monitor`` does not), else all of them."""
+    ``hil run`` needs the algorithms, ``hil monitor`` does not), else all of them; ``bench`` likewise for
+    ``hil bench``."""
     ap = argparse.ArgumentParser(prog="hil", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
 
@@ -160,77 +105,23 @@ def _parser(cmd: str | None = None) -> argparse.ArgumentParser:
     command("router", "run a Zenoh router (loopback by default)", router)
     command("report", "figures of a recorded run", report)
     command("busload", "bus-load budget per preset", busload)
-    command("bench", "benchmarks: commands that print figures", _bench_parsers)
+    command("bench", "benchmarks: commands that print figures", lambda p: _bench_parsers(p, bench))
     return ap
 
 
-def _bench_parsers(parser: argparse.ArgumentParser) -> None:
+def _bench_parsers(parser: argparse.ArgumentParser, bench: str | None = None) -> None:
+    """``hil bench NAME``: each bench declares its own options (``add_args``); with ``bench`` given only its module
+    is imported (``hil bench arc ...`` does not import the other benches), else every one."""
+    import importlib
+
     bsub = parser.add_subparsers(dest="bench", required=True)
-    bl = bsub.add_parser("link", help="lockstep speed, real-time on-time fraction, bus load")
-    bl.add_argument("--preset", default="graham2006")
-    bl.add_argument("--seconds", type=float, default=60.0, help="real-time run length")
-    bl.add_argument("--revolutions", type=int, default=2000, help="lockstep run length")
-    bl.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority of the real-time run (0: off)")
-    bl.add_argument("--realtime-lookahead", type=int, default=None,
-                    help="the real-time run's look-ahead [samples] (default one revolution)")
-    bl.set_defaults(func=_bench_link)
-    bi = bsub.add_parser("ilc", help="iterative learning of the DCRS (Graham & de Callafon 2006)")
-    bi.add_argument("--preset", default="graham2006")
-    bi.add_argument("--iterations", type=int, default=6)
-    bi.add_argument("--seed", type=int, default=1)
-    bi.add_argument("--plant-index", type=int, default=0, help="run on an uncertain plant (model error)")
-    bi.add_argument("--gamma", type=float, default=1.0, help="learning step size gamma in (0, 2)")
-    bi.add_argument("--revolutions", type=int, default=16, help="M: revolutions averaged per iteration")
-    bi.add_argument("--averaging", type=int, default=8, help="gamma_i = gamma / min(i + 1, averaging)")
-    bi.add_argument("--verify-revolutions", type=int, default=64, help="revolutions measuring the final table")
-    bi.add_argument("--plot", default=None, help="directory for the paper's figures (PNG)")
-    _model_args(bi)
-    bi.set_defaults(func=_bench_ilc)
-    ba = bsub.add_parser("arc", help="multiple-period adaptive-repetitive control (Perez-Arancibia et al.)")
-    ba.add_argument("--preset", default="perez2008")
-    ba.add_argument("--seconds", type=float, default=10.0, help="drive time per table cell")
-    ba.add_argument("--lookahead", type=int, default=5, help="look-ahead of the lockstep runs [samples]")
-    ba.add_argument("--seed", type=int, default=1)
-    ba.add_argument("--rows", default=None, help="the paper's Table I rows, comma-separated, or all (default: none)")
-    ba.add_argument("--plot", default=None, help="directory for the paper's figures 7-9 (PNG)")
-    ba.add_argument("--realtime-seconds", type=float, default=10.0,
-                    help="length of each real-time run (0: skip the real-time leg)")
-    ba.add_argument("--realtime-lookaheads", default="5,10,20,40,80",
-                    help="the real-time runs' look-aheads [samples], comma-separated (default 5,10,20,40,80)")
-    ba.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority of the real-time leg (0: off)")
-    ba.add_argument("--locations", type=int, default=0, help="RRO profiles/seeds of the Table II comparison")
-    _model_args(ba)
-    ba.set_defaults(func=_bench_arc)
-    bm = bsub.add_parser("mfxlms", help="adaptive repetitive control by modified filtered-x LMS (Shahsavari 2014)")
-    bm.add_argument("--preset", default="shahsavari2014")
-    bm.add_argument("--plants", type=int, default=50, help="uncertain plants (resonances within the preset's %%)")
-    bm.add_argument("--revolutions", type=int, default=100)
-    bm.add_argument("--harmonics", default=None, help="e.g. 20-42 (default 1..min(190, N/2))")
-    bm.add_argument("--algorithm", default="mfxlms", choices=("mfxlms", "lms", "nlms", "rls"))
-    bm.add_argument("--compare", default="", help="also run these on plant 0, e.g. lms,nlms,rls")
-    bm.add_argument("--seed", type=int, default=1)
-    bm.add_argument("--plot", default=None, help="directory for the paper's figures (PNG)")
-    _model_args(bm)
-    bm.set_defaults(func=_bench_mfxlms)
-    bt = bsub.add_parser("telemetry", help="telemetry cost and a slow subscriber's effect on the loop")
-    bt.add_argument("--preset", default="graham2006")
-    bt.add_argument("--seconds", type=float, default=20.0, help="real-time length of each of the three runs")
-    bt.set_defaults(func=_bench_telemetry)
-    bf = bsub.add_parser("faults", help="the fault matrix: link, process and model faults, fuzzing, access control")
-    bf.add_argument("--seconds", type=float, default=180.0, help="time budget of the matrix")
-    bf.add_argument("--soak", type=float, default=None, metavar="MINUTES", help="also a bounded soak run")
-    bf.add_argument("--fuzz", type=int, default=2000, help="examples per fuzzed input (100000 for the full count)")
-    bf.set_defaults(func=_bench_faults)
-    from hil.bench.commission import add_commission_args, commission_main
-
-    bc = add_commission_args(bsub.add_parser("commission", help="commission a drive, score the model against truth"))
-    bc.set_defaults(func=commission_main)
-    from hil.bench.methods import add_methods_args, methods_main
-
-    bq = add_methods_args(bsub.add_parser("methods", help="every method with its defaults on a commissioned drive"))
-    bq.set_defaults(func=methods_main)
-    for b in (bl, bi, ba, bm, bt, bf, bc):
-        b.add_argument("--json", action="store_true", help="print one JSON object")
+    for name, (module, help) in BENCHES.items():
+        p = bsub.add_parser(name, help=help)
+        if bench is None or bench == name:
+            mod = importlib.import_module(module)
+            mod.add_args(p)
+            p.add_argument("--json", action="store_true", help="print one JSON object")
+            p.set_defaults(func=mod.main)
 
 
 def _prog(argv: list[str]) -> str:
@@ -319,7 +210,8 @@ def _main(argv: list[str]) -> int:
         check_ctl(args)
         check_router(args)
         return ctl_main(args)
-    args = _parser(argv[0] if argv else None).parse_args(argv)
+    bench = argv[1] if argv[:1] == ["bench"] and len(argv) > 1 and argv[1] in BENCHES else None
+    args = _parser(argv[0] if argv else None, bench).parse_args(argv)
     check(args)
     return args.func(args)
 

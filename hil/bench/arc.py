@@ -32,6 +32,7 @@ to the injection sent). A late answer the drive replaces by zeros is a model err
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import numpy as np
@@ -49,7 +50,7 @@ from hil.algorithms.stats import pes_stats
 from hil.core import ParameterError
 from hil.runtime.loop import LinkFault
 
-from . import progress
+from . import add_model_args, print_result, progress
 from .harness import drive_process, lockstep_run
 from .product import bench_model, oracle_comparison
 from .truth import truth_model
@@ -331,3 +332,28 @@ def bench_arc(preset: str = "perez2008", seconds: float = 10.0, lookahead: int =
 
         result["figures"] = [str(f) for f in plot_arc(plot, designs, traces, p.fs_hz)]
     return result
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="perez2008")
+    p.add_argument("--seconds", type=float, default=10.0, help="drive time per table cell")
+    p.add_argument("--lookahead", type=int, default=5, help="look-ahead of the lockstep runs [samples]")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--rows", default=None, help="the paper's Table I rows, comma-separated, or all (default: none)")
+    p.add_argument("--plot", default=None, help="directory for the paper's figures 7-9 (PNG)")
+    p.add_argument("--realtime-seconds", type=float, default=10.0,
+                   help="length of each real-time run (0: skip the real-time leg)")
+    p.add_argument("--realtime-lookaheads", default=",".join(map(str, REALTIME_LOOKAHEADS)),
+                   help="the real-time runs' look-aheads [samples], comma-separated (default "
+                        f"{','.join(map(str, REALTIME_LOOKAHEADS))})")
+    p.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority of the real-time leg (0: off)")
+    p.add_argument("--locations", type=int, default=0, help="RRO profiles/seeds of the Table II comparison")
+    add_model_args(p)
+
+
+def main(args: argparse.Namespace) -> int:
+    rows = tuple(r for r in (",".join(ROWS) if args.rows == "all" else args.rows or "").split(",") if r)
+    return print_result(bench_arc(args.preset, args.seconds, args.lookahead, args.seed, rows, args.locations,
+                                  plot=args.plot, realtime_seconds=args.realtime_seconds,
+                                  realtime_lookaheads=args.realtime_lookaheads, rt_priority=args.rt_priority,
+                                  model=args.model, oracle=not args.no_oracle), args.json)

@@ -32,7 +32,7 @@ from firmware_sim.model import DriveModel
 from firmware_sim.preset import known_presets, load_preset
 from hil.model.drive_model import DriveModelFile
 
-from . import progress
+from . import print_result, progress
 from .truth import floor_run, truth_lines
 
 #: acceptance tolerances of the commissioning issue
@@ -268,17 +268,14 @@ def bench_commission_all(presets: list[str] | None = None, seed: int = 1, plant_
             "passed": [r["preset"] for r in rows if r["pass"]["all"]]}
 
 
-def add_commission_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="graham2006", help="preset name or .toml path")
     p.add_argument("--all", action="store_true", help="every shipped preset in turn (one JSON, a row per preset)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--plant-index", type=int, default=0, help="run on an uncertain plant (model error)")
-    return p
 
 
-def commission_main(args: argparse.Namespace) -> int:
-    from hil.cli import _print
-
+def main(args: argparse.Namespace) -> int:
     if args.all:
-        return _print(bench_commission_all(None, args.seed, args.plant_index), args.json)
-    return _print(bench_commission(args.preset, args.seed, args.plant_index), args.json)
+        return print_result(bench_commission_all(None, args.seed, args.plant_index), args.json)
+    return print_result(bench_commission(args.preset, args.seed, args.plant_index), args.json)

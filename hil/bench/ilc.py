@@ -20,6 +20,7 @@ the one in effect when the stop rule ended learning) is then frozen and measured
 
 from __future__ import annotations
 
+import argparse
 from typing import Any
 
 import numpy as np
@@ -36,7 +37,7 @@ from hil.protocol.codec import quantise
 from hil.protocol.link import Link
 from hil.runtime.loop import CompensatorLoop
 
-from . import progress
+from . import add_model_args, print_result, progress
 from .harness import drive_process
 from .product import bench_model, oracle_comparison
 
@@ -204,3 +205,22 @@ def _ilc_leg(preset: str, iterations: int, seed: int, plant_index: int, plot: st
         result["figures"] = [str(f) for f in plot_ilc(plot, result, labelled, ilc, n, tables,
                                                       s_true[ilc.harmonics - 1])]
     return result
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="graham2006")
+    p.add_argument("--iterations", type=int, default=6)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--plant-index", type=int, default=0, help="run on an uncertain plant (model error)")
+    p.add_argument("--gamma", type=float, default=1.0, help="learning step size gamma in (0, 2)")
+    p.add_argument("--revolutions", type=int, default=16, help="M: revolutions averaged per iteration")
+    p.add_argument("--averaging", type=int, default=8, help="gamma_i = gamma / min(i + 1, averaging)")
+    p.add_argument("--verify-revolutions", type=int, default=64, help="revolutions measuring the final table")
+    p.add_argument("--plot", default=None, help="directory for the paper's figures (PNG)")
+    add_model_args(p)
+
+
+def main(args: argparse.Namespace) -> int:
+    return print_result(bench_ilc(args.preset, args.iterations, args.seed, args.plant_index, args.plot, args.gamma,
+                                  args.revolutions, args.averaging, args.verify_revolutions, model=args.model,
+                                  oracle=not args.no_oracle), args.json)

@@ -8,6 +8,7 @@ sample (DRIVE_STATUS), over the samples it computed engaged.
 
 from __future__ import annotations
 
+import argparse
 import time
 
 from firmware_sim.preset import load_preset
@@ -18,7 +19,7 @@ from hil.protocol.link import Link
 from hil.runtime.loop import CompensatorLoop, LinkFault
 from hil.runtime.priority import raise_priority, restore_priority
 
-from . import progress
+from . import print_result, progress
 from .harness import cpu_seconds, drive_process
 
 #: look-ahead of the lockstep run: deeper pipelining between the two processes, same numbers
@@ -118,3 +119,17 @@ def busload_table() -> dict:
                      "busload_pct": round(b["busload_pct"], 2),
                      "classic_busload_pct": round(busload(p.fs_hz, p.sectors, fd=False)["busload_pct"], 2)})
     return {"limit_pct": 60.0, "presets": rows}
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="graham2006")
+    p.add_argument("--seconds", type=float, default=60.0, help="real-time run length")
+    p.add_argument("--revolutions", type=int, default=2000, help="lockstep run length")
+    p.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority of the real-time run (0: off)")
+    p.add_argument("--realtime-lookahead", type=int, default=None,
+                   help="the real-time run's look-ahead [samples] (default one revolution)")
+
+
+def main(args: argparse.Namespace) -> int:
+    return print_result(bench_link(args.preset, args.seconds, args.revolutions, args.rt_priority,
+                                   args.realtime_lookahead), args.json)

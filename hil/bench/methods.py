@@ -83,18 +83,16 @@ def bench_methods(preset: str, seed: int = 1, revolutions: int | None = None, mo
     return result
 
 
-def add_methods_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default=None, help="one preset (default: the untuned ones)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--revolutions", type=int, default=None, help="per run (default 4 s of drive time, >= 400)")
     p.add_argument("--model", default="commission", choices=MODEL_SOURCES,
                    help="design from the commissioned model (default) or the oracle's")
     p.add_argument("--methods", default=",".join(methods()), help="comma-separated")
-    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
-    return p
 
 
-def methods_main(args: argparse.Namespace) -> int:
+def main(args: argparse.Namespace) -> int:
     names = tuple(m for m in args.methods.split(",") if m)
     presets = (args.preset,) if args.preset else UNTUNED
     out = {"drives": [bench_methods(pr, args.seed, args.revolutions, args.model, names) for pr in presets]}

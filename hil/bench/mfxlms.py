@@ -29,6 +29,7 @@ draws the paper's figures (:mod:`hil.bench.mfxlms_plots`).
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import numpy as np
@@ -43,7 +44,7 @@ from hil.algorithms.stats import three_sigma_pct
 from hil.core import DriveInfo
 from hil.runtime.loop import LinkFault
 
-from . import progress
+from . import add_model_args, print_result, progress
 from .harness import drive_process, lockstep_run
 from .product import bench_model, oracle_comparison
 
@@ -324,3 +325,22 @@ def cost_per_sample(harmonics: int = 190, algorithm: str = "mfxlms", block: int 
             comp.process(i, pes[i:i + block])
         best = min(best, (time.process_time() - t0) / ((samples // block - 1) * block))
     return best
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="shahsavari2014")
+    p.add_argument("--plants", type=int, default=50, help="uncertain plants (resonances within the preset's %%)")
+    p.add_argument("--revolutions", type=int, default=100)
+    p.add_argument("--harmonics", default=None, help="e.g. 20-42 (default 1..min(190, N/2))")
+    p.add_argument("--algorithm", default="mfxlms", choices=("mfxlms", "lms", "nlms", "rls"))
+    p.add_argument("--compare", default="", help="also run these on plant 0, e.g. lms,nlms,rls")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--plot", default=None, help="directory for the paper's figures (PNG)")
+    add_model_args(p)
+
+
+def main(args: argparse.Namespace) -> int:
+    compare = tuple(a for a in args.compare.split(",") if a)
+    return print_result(bench_mfxlms(args.preset, args.plants, args.revolutions, args.harmonics, args.algorithm,
+                                     compare, args.seed, plot=args.plot, model=args.model,
+                                     oracle=not args.no_oracle), args.json)

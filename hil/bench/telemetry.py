@@ -9,6 +9,7 @@ statistics and publishing.
 
 from __future__ import annotations
 
+import argparse
 import subprocess
 import sys
 import time
@@ -20,7 +21,7 @@ from hil.runtime.service import running_service
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.zenoh_config import free_endpoint, session_config
 
-from . import progress
+from . import print_result, progress
 from .harness import drive_process
 
 SUBSCRIBER = """
@@ -79,3 +80,12 @@ def bench_telemetry(seconds: float = 20.0, preset: str = "graham2006") -> dict:
             "extra_late_samples_slow_subscriber": runs["slow_subscriber"]["drive_late_samples"]
             - runs["subscriber"]["drive_late_samples"],
             "lookahead_samples": runs["subscriber"]["lookahead_samples"]}
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="graham2006")
+    p.add_argument("--seconds", type=float, default=20.0, help="real-time length of each of the three runs")
+
+
+def main(args: argparse.Namespace) -> int:
+    return print_result(bench_telemetry(args.seconds, args.preset), args.json)

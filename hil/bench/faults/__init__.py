@@ -16,6 +16,7 @@ so it learns from the first revolution, without identification.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import tempfile
 import time
@@ -24,6 +25,7 @@ from pathlib import Path
 
 from firmware_sim.fault_proxy import DOWN, UP
 
+from .. import print_result
 from ..harness import drive_process
 from .common import (
     DRIVE_EXTRA,
@@ -126,3 +128,13 @@ def bench_faults(seconds_budget: float = 180.0, soak_minutes: float | None = Non
         "unauthorised_commands_refused": sum(r.get("unauthorised_commands_refused", 0) for r in ok),
         "rows": rows, "skipped": skipped, "soak": soaked, "fuzz": fuzzed,
     }
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seconds", type=float, default=180.0, help="time budget of the matrix")
+    p.add_argument("--soak", type=float, default=None, metavar="MINUTES", help="also a bounded soak run")
+    p.add_argument("--fuzz", type=int, default=2000, help="examples per fuzzed input (100000 for the full count)")
+
+
+def main(args: argparse.Namespace) -> int:
+    return print_result(bench_faults(args.seconds, args.soak, args.fuzz), args.json)
