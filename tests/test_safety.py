@@ -71,3 +71,4 @@ def test_limits_name_the_field():
         SafetyLimits(0.0, 1.0)
     with pytest.raises(ParameterError, match="slew"):
         SafetyLimits(1.0, -1.0)
+
