@@ -37,6 +37,8 @@ def iteration_table(history: list[dict], preset: str, seed: int) -> dict:
     rows: list[tuple[str, list[dict]]] = []  # (kind, its revolutions), in order
     for h in history:
         kind = {"idle": "baseline", "identifying": "identification", "learning": "iteration"}.get(h["state"])
+        if kind == "identification" and h.get("table_revolution") is not None:
+            kind = "iteration"  # a table was in effect: the state's label lags when one block held several revolutions
         if kind is None:
             continue
         same = rows and rows[-1][0] == kind and (kind != "iteration" or rows[-1][1][-1].get("table_revolution")
