@@ -72,3 +72,11 @@ def test_limits_name_the_field():
     with pytest.raises(ParameterError, match="slew"):
         SafetyLimits(1.0, -1.0)
 
+
+
+def test_a_strided_or_integer_block_is_taken_as_its_values():
+    stage = OutputStage(SafetyLimits(10.0, 10.0), 0.5, Ramp(1, gain=1.0))
+    counts, _ = injection_counts(np.arange(12.0)[::3], stage)  # not contiguous: 0, 3, 6, 9
+    assert counts.tolist() == [0, 6, 12, 18]  # value / lsb, all within the limits
+    counts, _ = injection_counts(np.array([1, 2]), stage)
+    assert counts.tolist() == [2, 4]

@@ -62,10 +62,11 @@ def injection_counts(values: np.ndarray, stage: OutputStage) -> tuple[np.ndarray
     ``[max(-A, last - slew), min(A, last + slew)]`` (both count as clamped); the count is
     ``rint(v / lsb)`` clipped to ``[-COUNT_MAX, COUNT_MAX]``.
     """
-    counts = np.empty(len(values), dtype=np.int16)
+    values = np.ascontiguousarray(values, dtype=np.float64)  # the compiled signature's layout
+    counts = np.empty(values.size, dtype=np.int16)
     r, lim = stage.ramp, stage.limits
-    r.gain, stage.last, clamped = _injection_counts(np.asarray(values, dtype=np.float64), r.gain, r.target, r.step,
-                                                    stage.last, lim.amplitude, lim.slew, stage.lsb, counts)
+    r.gain, stage.last, clamped = _injection_counts(values, r.gain, r.target, r.step, stage.last, lim.amplitude,
+                                                    lim.slew, stage.lsb, counts)
     return counts, clamped
 
 
