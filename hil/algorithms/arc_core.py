@@ -51,6 +51,16 @@ class ArcSignals:
         self.quantiser = quantiser
         self.count = 0
         self.sums = np.zeros(4)  # sum w_hat^2, psi^2, error^2; samples clipped
+        self._compile()
+
+    def _compile(self) -> None:
+        """Compile (or load from numba's cache) now, on copies of the state: not on the first PES block, where
+        a compilation of seconds would trip a real-time drive's watchdog."""
+        one, w, scratch = np.zeros(1), np.zeros(self.ntaps), np.zeros(0)
+        _arc_chunk(one, 0, self.mem.copy(), self.off, self.cap, self.taps, self.toff, self.tlen, self.tlag,
+                   *self.plant, self.x_plant.copy(), *self.g_plus_inv, self.x_gpi.copy(), self.stages, self.delay,
+                   self.ntaps, w, w, True, self.limit, False, False, scratch, scratch, 1.0, 0.0, scratch, np.zeros(1),
+                   np.zeros((1, self.ntaps)), np.zeros(1), np.zeros(4))
 
     def reset(self) -> None:
         self.mem[:] = 0.0
@@ -71,7 +81,8 @@ class ArcSignals:
         adapt = weights is not None
         _arc_chunk(np.ascontiguousarray(y, dtype=float), self.count, self.mem, self.off, self.cap, self.taps,
                    self.toff, self.tlen, self.tlag, *self.plant, self.x_plant, *self.g_plus_inv, self.x_gpi,
-                   self.stages, self.delay, self.ntaps, theta, weights if adapt else theta, adapt, self.limit,
+                   self.stages, self.delay, self.ntaps, np.ascontiguousarray(theta, dtype=float),
+                   np.ascontiguousarray(weights if adapt else theta, dtype=float), adapt, self.limit,
                    q is not None, shaped, q.c if shaped else np.zeros(0), q.past if shaped else np.zeros(0),
                    q.lsb if q is not None else 1.0, q.top if q is not None else 0.0, dither, v, phi, error,
                    self.sums)
