@@ -100,18 +100,18 @@ def test_a_feedback_method_with_late_injections_is_ramped_out_and_back_in():
     svc = _LinkService(comp)
     sup = Supervisor(svc)
     _revolutions(sup, svc, [0, 1, 0])  # one late sample: within 1 %
-    assert sup.link == "up" and svc.ramps == []
+    assert sup.link_state == "up" and svc.ramps == []
     _revolutions(sup, svc, [5])
-    assert sup.link == "late" and svc.state == "fault" and "5 injection samples late" in svc.alarms[-1]
+    assert sup.link_state == "late" and svc.state == "fault" and "5 injection samples late" in svc.alarms[-1]
     assert svc.ramps[-1].compensator is None  # ramped to zero
     _revolutions(sup, svc, [0] * 7 + [2] + [0] * 7)  # a late sample restarts the count
-    assert sup.link == "late"
+    assert sup.link_state == "late"
     _revolutions(sup, svc, [0])
-    assert sup.link == "up" and svc.ramps[-1].compensator is comp and comp.restored == {"theta": [0.0]}
+    assert sup.link_state == "up" and svc.ramps[-1].compensator is comp and comp.restored == {"theta": [0.0]}
 
 
 def test_late_injections_of_a_feedforward_method_are_left_to_the_data_quality_freeze():
     svc = _LinkService(_Method())  # feedback False: an ILC table or MFX-LMS regressor does not answer the PES
     sup = Supervisor(svc)
     _revolutions(sup, svc, [50, 50])
-    assert sup.link == "up" and svc.ramps == []
+    assert sup.link_state == "up" and svc.ramps == []

@@ -102,12 +102,12 @@ def _slot(cap, ring, j):
 
 
 @numba.njit(cache=True)
-def _at(mem, off, cap, ring, j):
+def _value(mem, off, cap, ring, j):
     return mem[off[ring] + _slot(cap, ring, j)]
 
 
 @numba.njit(cache=True)
-def _put(mem, off, cap, ring, j, value):
+def _store(mem, off, cap, ring, j, value):
     p = off[ring] + _slot(cap, ring, j)
     mem[p] = value
     mem[p + cap[ring]] = value
@@ -160,7 +160,7 @@ def _arc_chunk(y, s0, mem, off, cap, taps, toff, tlen, tlag, pa, pb, pc, pd, xp,
     n = y.size
     w_hat = np.empty(n)
     for t in range(n):  # the estimator, Fig. 3: w_hat = y - G_hat v (past v only: delay >= n)
-        w_hat[t] = y[t] - _state_space(pa, pb, pc, pd, xp[0], _at(mem, off, cap, _V, s0 + t - delay))
+        w_hat[t] = y[t] - _state_space(pa, pb, pc, pd, xp[0], _value(mem, off, cap, _V, s0 + t - delay))
     x = np.empty(n)  # K_o = kappa_o G+^-1, the recursion (18), stages in reverse
     for t in range(n):
         x[t] = _state_space(ga, gb, gc, gd, xg, w_hat[t])
@@ -168,22 +168,22 @@ def _arc_chunk(y, s0, mem, off, cap, taps, toff, tlen, tlag, pa, pb, pc, pd, xp,
     for k in range(stages - 1, -1, -1):
         ring = 4 + k
         for t in range(n):
-            _put(mem, off, cap, ring, s0 + t, x[t] + _fir(mem, off, cap, ring, taps, toff, tlen, tlag, 3 * k,
+            _store(mem, off, cap, ring, s0 + t, x[t] + _fir(mem, off, cap, ring, taps, toff, tlen, tlag, 3 * k,
                                                           s0 + t))
         for t in range(n):
             s = s0 + t
             k_o[t] += _fir(mem, off, cap, ring, taps, toff, tlen, tlag, 3 * k + 1, s)
-            x[t] = _at(mem, off, cap, ring, s) - _fir(mem, off, cap, ring, taps, toff, tlen, tlag, 3 * k + 2, s)
+            x[t] = _value(mem, off, cap, ring, s) - _fir(mem, off, cap, ring, taps, toff, tlen, tlag, 3 * k + 2, s)
     v_o = -k_o
     dw = w_hat.copy()  # D = prod_k (1 - q_k z^-P_k), eq. (13)
     for k in range(stages):
         ring = 4 + stages + k
         for t in range(n):
-            _put(mem, off, cap, ring, s0 + t, dw[t])
+            _store(mem, off, cap, ring, s0 + t, dw[t])
         for t in range(n):
             dw[t] -= _fir(mem, off, cap, ring, taps, toff, tlen, tlag, 3 * k + 2, s0 + t)
     for t in range(n):
-        _put(mem, off, cap, _DW, s0 + t, dw[t])
+        _store(mem, off, cap, _DW, s0 + t, dw[t])
     clipped = 0
     for t in range(n):  # K(Q) = K_o + Q D, eq. (25)
         acc = v_o[t] - _dot_window(mem, off, cap, _DW, theta, s0 + t)
@@ -200,7 +200,7 @@ def _arc_chunk(y, s0, mem, off, cap, taps, toff, tlen, tlag, pa, pb, pc, pd, xp,
                 v[t] = min(max(lsb * np.rint(v[t] / lsb), -top), top)
     w2 = 0.0
     for t in range(n):
-        _put(mem, off, cap, _V, s0 + t, v[t])
+        _store(mem, off, cap, _V, s0 + t, v[t])
         w2 += w_hat[t] * w_hat[t]
     sums[0], sums[1], sums[2], sums[3] = w2, 0.0, 0.0, clipped
     if not adapt:
@@ -209,10 +209,10 @@ def _arc_chunk(y, s0, mem, off, cap, taps, toff, tlen, tlag, pa, pb, pc, pd, xp,
     e2 = 0.0
     for t in range(n):
         s = s0 + t
-        desired = w_hat[t] + _state_space(pa, pb, pc, pd, xp[1], _at(mem, off, cap, _VO, s - delay))  # eq. (28)
-        _put(mem, off, cap, _VO, s, v_o[t])
-        psi = _state_space(pa, pb, pc, pd, xp[2], _at(mem, off, cap, _DW, s - delay))  # G_hat D w_hat
-        _put(mem, off, cap, _PSI, s, psi)
+        desired = w_hat[t] + _state_space(pa, pb, pc, pd, xp[1], _value(mem, off, cap, _VO, s - delay))  # eq. (28)
+        _store(mem, off, cap, _VO, s, v_o[t])
+        psi = _state_space(pa, pb, pc, pd, xp[2], _value(mem, off, cap, _DW, s - delay))  # G_hat D w_hat
+        _store(mem, off, cap, _PSI, s, psi)
         psi2 += psi * psi
         last = off[_PSI] + _slot(cap, _PSI, s - ntaps + 1) + ntaps - 1
         acc = desired

@@ -141,7 +141,7 @@ class Service:
     @property
     def link_state(self) -> str:
         """``up``, ``heartbeat`` (no DRIVE_STATUS while PES flows) or ``down`` (reconnecting)."""
-        return self.supervisor.link
+        return self.supervisor.link_state
 
     def set_state(self, state: str, alarm: str | None = None) -> None:
         changed = state != self.status.state or alarm is not None
@@ -312,7 +312,7 @@ class Service:
                 "drive_clamped": c.drive_status.get("drive_clamped", 0), "sent_batches": c.sent_batches,
                 "pes_batches": c.pes_batches, "pes_dropped": c.pes_dropped,
                 "rejected": dict(self.loop.link.counters.rejected),
-                "telemetry_dropped": getattr(self.publisher, "dropped", 0), "link": self.supervisor.link,
+                "telemetry_dropped": getattr(self.publisher, "dropped", 0), "link": self.supervisor.link_state,
                 "faults": len(self.faults), "quality_frozen": self.quality_frozen,
                 "frozen_revolutions": round(self.frozen_revolutions, 2)}
 
@@ -436,14 +436,14 @@ class Service:
         self._stop_now = False
         self._until = until
         while t_end is None or time.perf_counter() < t_end:
-            if self.supervisor.link == "down":
+            if self.supervisor.link_state == "down":
                 if self._closing or (until is not None and until(self)):
                     return
                 self.supervisor.reconnect()
                 continue
             left = None if t_end is None else max(t_end - time.perf_counter(), 0.0)
             try:
-                self.loop.run(self._check, seconds=left if left is not None else 1.0)
+                self.loop.run(self._on_block, seconds=left if left is not None else 1.0)
                 if self._reengage is not None:
                     comp, self._reengage = self._reengage, None
                     self.engage(comp, ramp_in=not isinstance(comp, ZeroInjection))
@@ -453,7 +453,7 @@ class Service:
             if self._stop_now:
                 return
 
-    def _check(self, k: int, pes: np.ndarray) -> bool:
+    def _on_block(self, k: int, pes: np.ndarray) -> bool:
         done = self._on_pes(k, pes)
         if self._until is not None and self._until(self):
             self._stop_now = True
@@ -470,7 +470,7 @@ class Service:
         self._try_save()
         self._closing = True
         try:
-            if self.loop.ramp.gain > 0 and self.loop.compensator is not None and self.supervisor.link != "down":
+            if self.loop.ramp.gain > 0 and self.loop.compensator is not None and self.supervisor.link_state != "down":
                 self.ramp_to(Transition(None, "stopped", None))
                 self.run(seconds=2.0, until=lambda s: s.transition is None)
             self.loop.disengage()

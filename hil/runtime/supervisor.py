@@ -54,7 +54,7 @@ class Supervisor:
         self._clean_from = 0  # first sample after the last anomaly
         #: "up", "heartbeat" (no DRIVE_STATUS, PES flowing), "late" (a feedback method's injections late),
         #: "down" (reconnecting)
-        self.link = "up"
+        self.link_state = "up"
         self.resume: tuple[Transition, dict | None] | None = None  # what ran before a link fault, its snapshot
         self._retry_at = 0.0
         self.own_link = False  # the loop's link was opened by reconnecting (closed by the service)
@@ -107,12 +107,12 @@ class Supervisor:
         svc = self.svc
         age = (svc.loop.pes_next or 0) - svc.loop.status_sample
         revolutions = svc.policy.status_revolutions
-        if self.link == "up" and age > revolutions * svc.info.sectors:
+        if self.link_state == "up" and age > revolutions * svc.info.sectors:
             self.lost(f"no DRIVE_STATUS (the drive's heartbeat) for {revolutions} revolutions")
-            self.link = "heartbeat"
+            self.link_state = "heartbeat"
             svc.ramp_to(Transition(None, "fault", svc.status.method))
-        elif self.link == "heartbeat" and age <= svc.info.sectors:
-            self.link = "up"
+        elif self.link_state == "heartbeat" and age <= svc.info.sectors:
+            self.link_state = "up"
             self.recovered()
 
     def punctuality(self) -> None:
@@ -122,22 +122,22 @@ class Supervisor:
         late = svc.loop.counters.drive_status.get("drive_late", 0)
         new, self._late_seen = late - self._late_seen, late
         limit = svc.policy.late_fraction * svc.info.sectors
-        if self.link == "up" and new > limit and getattr(svc.loop.compensator, "feedback", False) \
+        if self.link_state == "up" and new > limit and getattr(svc.loop.compensator, "feedback", False) \
                 and svc.state in RUNNING:
             self.lost(f"{new} injection samples late in the last revolution (more than {limit:g}): the feedback "
                       "design assumes each arrives within its look-ahead; ramped out until they are on time")
-            self.link, self._on_time = "late", 0
+            self.link_state, self._on_time = "late", 0
             svc.ramp_to(Transition(None, "fault", svc.status.method))
-        elif self.link == "late":
+        elif self.link_state == "late":
             self._on_time = self._on_time + 1 if new == 0 else 0
             if self._on_time >= svc.policy.status_revolutions:
-                self.link = "up"
+                self.link_state = "up"
                 self.recovered()
 
     def down(self, why: str) -> None:
         """The link failed (:class:`LinkFault`): alarm, and reconnect from ``retry_s`` on."""
         self.lost(why)
-        self.link, self._retry_at = "down", time.perf_counter() + self.svc.policy.retry_s
+        self.link_state, self._retry_at = "down", time.perf_counter() + self.svc.policy.retry_s
 
     def lost(self, why: str) -> None:
         """A link fault: remember what ran to resume it later (first detection only), alarm."""
@@ -203,6 +203,6 @@ class Supervisor:
             svc.engage(ZeroInjection(svc.info, loop.lookahead, channel), ramp_in=True)
         except LinkFault:
             return False
-        self.link = "up"
+        self.link_state = "up"
         self.recovered()
         return True
