@@ -219,20 +219,19 @@ class ArcCompensator(Compensator):
         self._psi_power = 0.0
         # blocks computable at once: G_hat looks back >= delay samples, each R_k loop >= t_lag
         self.max_chunk = c = min(plant.delay, *(s.t_lag for s in self.design.stages))
-        self._k_o = RepetitiveFilter(self.design, c)
-        self._d = InternalModel(self.design, c)
-        self._g_est = PlantFilter(plant, c)  # G_hat v (applied v): the estimator
-        self._g_rep = PlantFilter(plant, c)  # G_hat v_o: desired R_o D w_hat
-        self._g_reg = PlantFilter(plant, c)  # G_hat D w_hat: regressor
-        self._dw = Ring(taps + c)
-        self._psi = Ring(taps + c)
         self.limit = info.full_scale(Channel.DAC)
         self._quantiser = None if shaping is None else ShapedQuantiser(
             info.dac_lsb, noise_shaping_filter(plant, int(shaping)), self.limit)
         if core not in ("compiled", "numpy"):
             raise ParameterError("core", core, "'compiled' or 'numpy'")
-        self._signals = None if core == "numpy" else ArcSignals(self.design, plant, taps, c, self.limit,
-                                                                   self._quantiser)
+        reference = core == "numpy"  # each path builds only its own buffers
+        self._k_o = RepetitiveFilter(self.design, c) if reference else None
+        self._d = InternalModel(self.design, c) if reference else None
+        # G_hat v (applied v): the estimator; G_hat v_o: desired R_o D w_hat; G_hat D w_hat: regressor
+        self._g_est, self._g_rep, self._g_reg = ((PlantFilter(plant, c) for _ in range(3)) if reference
+                                                 else (None, None, None))
+        self._dw, self._psi = (Ring(taps + c), Ring(taps + c)) if reference else (None, None)
+        self._signals = None if reference else ArcSignals(self.design, plant, taps, c, self.limit, self._quantiser)
         self._phi, self._error = np.empty((c, taps)), np.empty(c)  # the compiled path's chunk rows
         self.saturations = 0
         self.clipped = 0

@@ -114,26 +114,24 @@ def _store(mem, off, cap, ring, j, value):
 
 
 @numba.njit(cache=True)
-def _fir(mem, off, cap, ring, taps, toff, tlen, tlag, f, s):
-    """``sum_i taps_f[i] x_{s - lag_f - i}`` on ``ring`` (``Ring.fir`` for one sample)."""
-    m = tlen[f]
-    last = off[ring] + _slot(cap, ring, s - tlag[f] - m + 1) + m - 1  # x_{s - lag}, the run read backwards
-    t0 = toff[f]
+def _newest(off, cap, ring, s, m):
+    """Position of ``x_s`` at the end of a contiguous run holding ``x_{s-m+1} .. x_s`` (each value stored twice)."""
+    return off[ring] + _slot(cap, ring, s - m + 1) + m - 1
+
+
+@numba.njit(cache=True)
+def _backward_dot(mem, newest, coef, c0, m):
+    """``sum_i coef[c0 + i] mem[newest - i]`` for ``i < m``."""
     acc = 0.0
     for i in range(m):
-        acc += taps[t0 + i] * mem[last - i]
+        acc += coef[c0 + i] * mem[newest - i]
     return acc
 
 
 @numba.njit(cache=True)
-def _dot_window(mem, off, cap, ring, coef, s):
-    """``sum_i coef[i] x_{s - i}`` (a row of ``Ring.window`` times ``coef``)."""
-    m = coef.size
-    last = off[ring] + _slot(cap, ring, s - m + 1) + m - 1
-    acc = 0.0
-    for i in range(m):
-        acc += coef[i] * mem[last - i]
-    return acc
+def _fir(mem, off, cap, ring, taps, toff, tlen, tlag, f, s):
+    """``sum_i taps_f[i] x_{s - lag_f - i}`` on ``ring`` (``Ring.fir`` for one sample)."""
+    return _backward_dot(mem, _newest(off, cap, ring, s - tlag[f], tlen[f]), taps, toff[f], tlen[f])
 
 
 @numba.njit(cache=True)
@@ -186,7 +184,7 @@ def _arc_chunk(y, s0, mem, off, cap, taps, toff, tlen, tlag, pa, pb, pc, pd, xp,
         _store(mem, off, cap, _DW, s0 + t, dw[t])
     clipped = 0
     for t in range(n):  # K(Q) = K_o + Q D, eq. (25)
-        acc = v_o[t] - _dot_window(mem, off, cap, _DW, theta, s0 + t)
+        acc = v_o[t] - _backward_dot(mem, _newest(off, cap, _DW, s0 + t, ntaps), theta, 0, ntaps)  # a Ring.window row
         if not np.isfinite(acc) or abs(acc) > limit:
             clipped += 1
             acc = 0.0 if np.isnan(acc) else min(max(acc, -limit), limit)
@@ -214,7 +212,7 @@ def _arc_chunk(y, s0, mem, off, cap, taps, toff, tlen, tlag, pa, pb, pc, pd, xp,
         psi = _state_space(pa, pb, pc, pd, xp[2], _value(mem, off, cap, _DW, s - delay))  # G_hat D w_hat
         _store(mem, off, cap, _PSI, s, psi)
         psi2 += psi * psi
-        last = off[_PSI] + _slot(cap, _PSI, s - ntaps + 1) + ntaps - 1
+        last = _newest(off, cap, _PSI, s, ntaps)
         acc = desired
         for i in range(ntaps):
             phi[t, i] = mem[last - i]
