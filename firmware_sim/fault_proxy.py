@@ -3,26 +3,14 @@
     python -m firmware_sim.fault_proxy --upstream 127.0.0.1:29536 --seed 1 \\
         --down '{"loss": 0.01}' --up '{"stall": 0.001}' --sever-after 5 --seconds 60
 
-The compensator connects its python-can ``socketcand`` bus (unmodified) to the proxy,
-which connects each client to the drive's server and forwards the ASCII stream both ways,
-one ``< ... >`` message at a time. The handshake (``< hi >``, ``< open >``, ``< rawmode >``,
-``< ok >``) passes untouched and unsplit; frames (``< send ... >`` upstream, compensator to
-drive, and ``< frame ... >`` downstream) get the faults of their direction, each drawn per
-frame from one seeded generator (:class:`LinkFaults`):
+The compensator connects its python-can ``socketcand`` bus (unmodified) to the proxy, which
+connects each client to the drive's server and forwards the ASCII stream both ways, one
+``< ... >`` message at a time. The handshake passes untouched; frames get the faults of their
+direction (:class:`LinkFaults`: ``loss``, ``duplicate``, ``reorder``, ``corrupt_seq``,
+``corrupt_length``, ``corrupt_id``, ``stall``), each drawn per frame from one seeded generator.
+``sever_after_s`` closes every connection once, that long after the first client connected.
 
-``loss``            the frame is dropped
-``duplicate``       sent twice
-``reorder``         held back and sent after the next frame of its direction (counted then;
-                    sent alone, not counted, if none follows within ``REORDER_WAIT_S``)
-``corrupt_seq``     batch frames only: another 4-bit sequence counter
-``corrupt_length``  one byte less or one more (the ``send`` length field follows, so the
-                    drive's codec sees a frame of the wrong length)
-``corrupt_id``      an 11-bit id the protocol does not use
-``stall``           the direction stops for ``stall_ms`` (uniform), then everything queued
-                    goes out in order (a latency spike)
-
-``sever_after_s`` closes both sockets of every connection that long after the first client
-connected (once); new connections are served again, so a client can reconnect.
+Each fault exactly: ``docs/benches.md`` ("The fault proxy").
 """
 
 from __future__ import annotations

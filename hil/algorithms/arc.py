@@ -1,3 +1,4 @@
+# Over 500 lines: one compensator (estimator, K(Q), the Q update and its four guards, persistence).
 """Multiple-period adaptive-repetitive control (ARC) of Pérez-Arancibia, Tsao & Gibson (2008), on the DAC.
 
 Feedback form (eqs. 8-10, Figs. 3 and 6), ``v_k`` applied at ``k + L``::

@@ -1,33 +1,16 @@
 """``hil bench arc``: multiple-period adaptive-repetitive control (Pérez-Arancibia, Tsao, Gibson) over the link.
 
-Lockstep runs of the drive in its own process with the feedback compensator
-answering ``L`` samples ahead (``L`` is in the plant it is designed for). First the product:
-the drive is commissioned over the link (:mod:`hil.bench.product`) and
-:func:`hil.algorithms.design.design_arc` designs from that model as ``hil run --method arc`` does
-(periods from the detected lines, ``K_o`` from the fitted ``R``, ``Q`` by inverse QR-RLS, margins
-checked on the model and its uncertainty before it engages); ``oracle`` runs the same design from the
-oracle model. Each reports its final PES 3-sigma and the margins on the fitted model and on the
-drive's true plant (with ``Q`` as adapted). The paper's comparison follows on demand, on the
-commissioned model: ``rows`` gives the structure of the paper's Table I: rows no_q / qrrls_N / lms_N,
-columns one (120 Hz), two (70, 120 Hz) and three (70, 120, 407 Hz) periods;
-``locations`` repeats the three-period comparison over six RRO profiles /
-seeds like its Table II. Every cell is the PES 3-sigma [% of track] over the
-last revolutions of its run (``tail_revolutions``, at most half of it); the floor is the
-same drive with every periodic and repeatable disturbance off, same noise seed. The
-default look-ahead is one batch (5 samples), the shortest the link allows: the paper's
-controller answers within the sample, and the part of the noise a feedback ``Q`` can
-predict vanishes quickly with the look-ahead (see ``theory``).
+Lockstep runs of the drive in its own process with the feedback compensator answering ``L``
+samples ahead (``L`` is in the plant it is designed for). The product leg commissions the drive
+over the link (:mod:`hil.bench.product`) and designs with :func:`hil.algorithms.design.design_arc`
+as ``hil run --method arc`` does; ``oracle`` runs the same design from the oracle model. Each
+reports its final PES 3-sigma and the margins on the fitted model and on the true plant (``Q`` as
+adapted). On demand: the paper's Table I (``rows``) and Table II (``locations``) on the commissioned
+model, ``theory`` (the disturbance model's predictions, the Wiener ``Q`` of eq. 28, the H2 floor),
+and ``realtime``: the design against a real-time drive at each look-ahead of
+``REALTIME_LOOKAHEADS`` (on-time fraction, PES 3-sigma, the loop's time split, turnaround).
 
-Rows ``qrrls_N`` / ``lms_N`` are the paper's scheme (eq. 28 alone); ``qrrls_64_margin`` adds
-the compensator's default margin penalty. Margins (MGM, MPM at the plant input) are given
-for every LTI design (``Q = 0``) and for every adapted ``Q`` at the end of its run.
-``theory`` holds what the drive's known disturbance model predicts (no quantisation of the
-injection): the baseline NRRO, the steady state of each design, the Wiener ``Q`` of eq. (28)
-and the H2 (minimum-variance) floor of any linear feedback with this look-ahead.
-``realtime`` runs the three-period QR-RLS design against the drive in real time at each look-ahead of
-``REALTIME_LOOKAHEADS``, and reports for each the drive's on-time fraction, the PES 3 sigma and the loop's
-time split (receive, placement, compute, output, send per sample; turnaround from the drive's frame stamp
-to the injection sent). A late answer the drive replaces by zeros is a model error for the estimator.
+What every figure means: ``docs/benches.md`` ("hil bench arc").
 """
 
 from __future__ import annotations

@@ -1,30 +1,15 @@
 """``hil bench mfxlms``: adaptive repetitive control by modified filtered-x LMS (Shahsavari et al. 2014).
 
-Each uncertain plant (``plant_variation``: resonances within the preset's ±%) is
-a drive in its own process, run in lockstep over the socketcand link with a
-look-ahead of one revolution. The compensator is the product's: plant 0 (nominal) is
-commissioned over the link (:mod:`hil.bench.product`) and
-:func:`hil.algorithms.design.design_mfxlms` designs from that model (harmonics above the
-baseline's noise, ``R`` measured, ``V^d`` from the estimated floor, step weights from the measured
-uncertainty, staging), as ``hil run --method mfxlms`` does; every plant then runs that one design
-(the paper's robustness experiment: a design from the nominal drive on drives that differ).
-``--model truth`` designs from the oracle model, and by default both designs run on the same plants.
-The floor of each plant is the same drive with its repeatable content off, same noise seed (so the
-same noise, revolution by revolution: the ratio to it is the excess the compensator leaves).
+Each uncertain plant (resonances within the preset's ±%) is a drive in its own process, lockstep
+over the socketcand link, look-ahead one revolution. Plant 0 is commissioned over the link
+(:mod:`hil.bench.product`) and :func:`hil.algorithms.design.design_mfxlms` designs from that model
+as ``hil run --method mfxlms`` does; every plant runs that one design (the paper's robustness
+experiment). ``--model truth`` designs from the oracle model, beside it on the same plants. Each
+plant is scored against its own floor (the same drive, repeatable content off, same noise seed).
+``--compare`` adds LMS, NLMS and RLS (eq. 20); ``--plot DIR`` draws the paper's figures
+(:mod:`hil.bench.mfxlms_plots`).
 
-Figures: ``revolutions_to_target`` is the first revolution from which the worst
-plant's 3-sigma stays within ``TARGET`` x the plants' mean floor of the same
-revolution (until the switch; ``..._after_switch`` from the switch on);
-``worst_ratio_to_floor`` is the largest 3-sigma over the plant's own floor from
-revolution 30 (and from 30 after the switch); ``parameters_settled_revolution``
-the first from which ``theta`` of plant 0 stays within 10 % (norm) of its value
-before the switch; ``improvement_pct`` compares the last 10 revolutions before the
-switch (and the run's last 10) with the uncompensated drive.
-
-LMS and NLMS (``--compare``) run with the design's ``mu_ub``, weights and staging (the
-same initial convergence rate) and no step-size law; RLS (eq. 20) with forgetting
-1 (with 0.999 it diverged at revolution 75 on plant 0: ``P`` winds up). ``--plot DIR``
-draws the paper's figures (:mod:`hil.bench.mfxlms_plots`).
+What every figure means: ``docs/benches.md`` ("hil bench mfxlms").
 """
 
 from __future__ import annotations

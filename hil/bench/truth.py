@@ -2,36 +2,12 @@
 
 What commissioning would measure if it measured perfectly, for the method benches' ``--model truth``
 and for scoring commissioning (``hil bench commission``). Only a bench may build it: it reads the
-emulated drive's insides (``firmware_sim``), which the compensator never sees.
+emulated drive's insides (``firmware_sim``), which the compensator never sees. It holds the exact
+``S`` and ``R`` at the harmonics and on the finer grid (zero uncertainty), their exact pole-zero
+models, the repeatable PES of the drive's runout, the floor (same drive and seed, RRO off), each
+harmonic's line noise in an ``M``-revolution mean, and the periodic lines at the PES.
 
-- ``s_measured`` / ``r_measured``: the exact ``S`` and ``R`` at the rotation harmonics ``k = 1 .. N/2``,
-  ``s_grid`` / ``r_grid`` on the grid four times finer (its lines ``j = 1 .. 2N`` of period ``4N``,
-  multiples of 4 left out as commissioning leaves them: those are the harmonics), all with zero
-  uncertainty (``revolutions = 0``: a model, not a measurement).
-- ``s_model`` / ``r_model``: :func:`~hil.model.rational.zpk_of_state_space` of the exact closed loops,
-  ``R = feedback(G, C) = G / (1 + G C)`` and ``S = feedback(1, G C) = 1 / (1 + G C)``; their
-  ``fit_error`` / ``validation_error`` are the RMS relative errors against ``DriveModel.sensitivity`` /
-  ``process_sensitivity`` on the grid and at the harmonics (1e-6 or better on every shipped preset;
-  :func:`truth_model` refuses one above 1e-4).
-- ``rro``: the repeatable PES the drive's written-in runout makes, ``S`` applied to the drive's RRO
-  table at the harmonics (:func:`hil.bench.ilc.true_rro` with no table), at revolution ``revolution``
-  (a preset with ``rro_switch`` changes table at ``rro_switch_revolution``).
-- ``floor_3sigma``: ``3 std`` of the same drive, same noise seed, with RRO off (``repeatable=False``;
-  periodic lines and noise stay on) over ``revolutions`` revolutions from ``first_revolution``;
-  ``baseline_pes_3sigma`` the same with RRO on.
-- ``rro_line_noise``: the standard error of each harmonic's RRO line in a mean of ``revolutions``
-  revolutions (``k = 0 .. N/2``, as :func:`hil.algorithms.spectrum.baseline_statistics` gives it),
-  taken from the RRO-off run's own revolution-to-revolution spread of the line: the noise a
-  ``revolutions``-revolution baseline of this drive would carry. For white NRRO of standard deviation
-  ``sigma = floor_3sigma / 3`` it is about ``sigma sqrt(4 / N) / sqrt(M)`` (the complex line's RMS;
-  ``sigma sqrt(2 / N) / sqrt(M)`` for each of its real and imaginary parts; ``sigma / sqrt(N M)`` at
-  DC and Nyquist); the drive's NRRO is coloured (windage through ``R``, sensor noise through ``S``), so
-  the per-harmonic figure is the honest one.
-- ``lines``: the preset's periodic disturbances at the PES, ``|S(f)| a`` for a line at the output and
-  ``|R(f)| a`` at the input.
-- ``commissioning``: ``baseline_revolutions`` (``revolutions``), ``seconds = 0`` (nothing was run on a
-  link), and the floor figures; ``source = "truth"``; ``info`` is what the drive states
-  (:func:`firmware_sim.drive.drive_info`).
+Each field and how it is computed: ``docs/benches.md`` ("The oracle model").
 """
 
 from __future__ import annotations

@@ -1,13 +1,11 @@
 """The compensator service: state machine, bumpless transitions, telemetry, commands, safety.
 
-States: ``idle`` -> ``identifying`` -> ``learning`` / ``adapting`` -> ``holding`` (frozen)
--> ``stopped``, plus ``fault``. The drive is always engaged (a zero injection when
-nothing runs), so PES and telemetry flow in every state. Starting ramps the
-injection in over one revolution, stopping ramps it to zero, switching method
-ramps the old one out before the new one ramps in; adaptation is frozen while a
-ramp runs. On any fault the injection ramps to zero and holds, and an alarm
-says why. Commands arrive between PES blocks (never inside the algorithms); a
-refused command changes nothing.
+States: ``idle`` -> ``identifying`` -> ``learning`` / ``adapting`` -> ``holding`` (frozen) -> ``stopped``,
+plus ``fault``. The drive is always engaged (a zero injection when nothing runs), so PES and telemetry
+flow in every state. Starting ramps the injection in over one revolution, stopping ramps it to zero,
+switching method ramps the old one out before the new one ramps in; adaptation is frozen while a ramp
+runs. On any fault the injection ramps to zero and holds, and an alarm says why. Commands arrive between
+PES blocks (never inside the algorithms); a refused command changes nothing.
 
 The service delegates: the verbs to :class:`~.handlers.CommandHandler`, the guards, the data-quality
 freeze, the heartbeat and reconnection to :class:`~.supervisor.Supervisor`, saving a changed learned
