@@ -3,7 +3,7 @@
     hil demo [--seconds 30] [--lockstep] [--drives 4] [--json]   drive + router + service with ILC
     hil run --link socketcand://127.0.0.1:PORT --method ilc       the service
     hil commission --link URL --out d0.model.npz                   measure the drive, write its model
-    hil bench link|ilc|mfxlms|arc|telemetry|faults --json                             benchmarks (figures on stdout)
+    hil bench link|ilc|mfxlms|arc|commission|methods|... --json benchmarks (figures on stdout)
     hil busload                                                    bus-load budget per preset
     hil ctl|monitor|router ...                                     operator commands, dashboard, zenoh router
     hil report RUN --out DIR                                       figures of a recorded run
@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import sys
 import warnings
@@ -29,6 +30,32 @@ BENCHES = {
     "commission": ("hil.bench.commission", "commission a drive, score the model against truth"),
     "methods": ("hil.bench.methods", "every method with its defaults on a commissioned drive"),
 }
+
+
+#: ``hil NAME``: the module, its function adding NAME's options (returning the parser), the function running it,
+#: and the one-line help (module ``""``: this one); imported only when NAME is the command run (or for ``hil --help``)
+COMMANDS = {
+    "demo": ("hil.bench.demo", "add_demo_args", "demo_main", "drive + router + service with ILC, one command"),
+    "run": ("hil.runtime.app", "add_run_args", "run_main", "the compensator service"),
+    "commission": ("hil.runtime.app", "add_commission_args", "commission_main",
+                   "measure the drive and write its model file"),
+    "ctl": ("hil.commands.client", "add_ctl_args", "ctl_main", "send an operator command to drives"),
+    "monitor": ("hil.telemetry.monitor", "add_monitor_args", "monitor_main", "live dashboard of every drive seen"),
+    "router": ("hil.telemetry.router", "add_router_args", "router_main", "run a Zenoh router (loopback by default)"),
+    "report": ("", "_add_report_args", "_report", "figures of a recorded run"),
+    "busload": ("", "_add_busload_args", "_busload", "bus-load budget per preset"),
+}
+
+
+def _add_report_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    p.add_argument("run")
+    p.add_argument("--out", required=True)
+    return p
+
+
+def _add_busload_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    p.add_argument("--json", action="store_true")
+    return p
 
 
 def _busload(args: argparse.Namespace) -> int:
@@ -53,67 +80,20 @@ def _parser(cmd: str | None = None, bench: str | None = None) -> argparse.Argume
     ap = argparse.ArgumentParser(prog="hil", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
 
-    def command(name: str, help: str, build) -> None:
+    for name, (module, add, run, help) in COMMANDS.items():
         parser = sub.add_parser(name, help=help)
         if cmd is None or cmd == name:
-            build(parser)
-
-    def demo(p):
-        from hil.bench.demo import add_demo_args, demo_main
-
-        add_demo_args(p).set_defaults(func=demo_main)
-
-    def run(p):
-        from hil.runtime.app import add_run_args, run_main
-
-        add_run_args(p).set_defaults(func=run_main)
-
-    def commission(p):
-        from hil.runtime.app import add_commission_args, commission_main
-
-        add_commission_args(p).set_defaults(func=commission_main)
-
-    def ctl(p):
-        from hil.commands.client import add_ctl_args, ctl_main
-
-        add_ctl_args(p).set_defaults(func=ctl_main)
-
-    def monitor(p):
-        from hil.telemetry.monitor import add_monitor_args, monitor_main
-
-        add_monitor_args(p).set_defaults(func=monitor_main)
-
-    def router(p):
-        from hil.telemetry.router import add_router_args, router_main
-
-        add_router_args(p).set_defaults(func=router_main)
-
-    def report(p):
-        p.add_argument("run")
-        p.add_argument("--out", required=True)
-        p.set_defaults(func=_report)
-
-    def busload(p):
-        p.add_argument("--json", action="store_true")
-        p.set_defaults(func=_busload)
-
-    command("demo", "drive + router + service with ILC, one command", demo)
-    command("run", "the compensator service", run)
-    command("commission", "measure the drive and write its model file", commission)
-    command("ctl", "send an operator command to drives", ctl)
-    command("monitor", "live dashboard of every drive seen", monitor)
-    command("router", "run a Zenoh router (loopback by default)", router)
-    command("report", "figures of a recorded run", report)
-    command("busload", "bus-load budget per preset", busload)
-    command("bench", "benchmarks: commands that print figures", lambda p: _bench_parsers(p, bench))
+            mod = importlib.import_module(module) if module else sys.modules[__name__]
+            getattr(mod, add)(parser).set_defaults(func=getattr(mod, run))
+    bench_parser = sub.add_parser("bench", help="benchmarks: commands that print figures")
+    if cmd is None or cmd == "bench":
+        _bench_parsers(bench_parser, bench)
     return ap
 
 
 def _bench_parsers(parser: argparse.ArgumentParser, bench: str | None = None) -> None:
     """``hil bench NAME``: each bench declares its own options (``add_args``); with ``bench`` given only its module
     is imported (``hil bench arc ...`` does not import the other benches), else every one."""
-    import importlib
-
     bsub = parser.add_subparsers(dest="bench", required=True)
     for name, (module, help) in BENCHES.items():
         p = bsub.add_parser(name, help=help)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import enum
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, ClassVar
@@ -78,16 +79,20 @@ def database() -> cantools.database.can.Database:
 # ---------------------------------------------------------------------------------------------- frames
 
 class _Frame:
-    """Non-batch frames: fields are the DBC signals of ``message`` unless a subclass maps them."""
+    """Non-batch frames: fields are the DBC signals of ``message`` unless a subclass maps them;
+    ``decoders`` turns a received signal into its field's type (an enum, a channel); ``counters`` are
+    16-bit counts sent saturated at 65535."""
 
     message: ClassVar[str]
+    decoders: ClassVar[dict[str, Callable[[Any], Any]]] = {}
+    counters: ClassVar[tuple[str, ...]] = ()
 
     def signals(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        return _saturate({f.name: getattr(self, f.name) for f in fields(self)}, self.counters)
 
     @classmethod
     def from_signals(cls, signals: dict[str, Any]) -> _Frame:
-        return cls(**signals)
+        return cls(**{k: cls.decoders[k](v) if k in cls.decoders else v for k, v in signals.items()})
 
 
 def _enum(kind: type[enum.IntEnum], value: int, name: str) -> enum.IntEnum:
@@ -107,29 +112,26 @@ class Engage(_Frame):
     """ENGAGE: ``command`` 0 disengage / 1 engage; ``start_sample`` 0 lets the drive choose."""
 
     message: ClassVar[str] = "ENGAGE"
+    decoders: ClassVar[dict[str, Callable[[Any], Any]]] = {
+        "command": lambda v: _enum(Command, v, "command"), "channel": _channel}
     command: Command
     channel: Channel | int
     lookahead: int
     start_sample: int = 0
 
-    @classmethod
-    def from_signals(cls, s: dict[str, Any]) -> Engage:
-        return cls(_enum(Command, s["command"], "command"), _channel(s["channel"]), s["lookahead"],
-                   s["start_sample"])
-
 
 @dataclass(frozen=True)
 class EngageAck(_Frame):
-    message: ClassVar[str] = "ENGAGE_ACK"
+    """ENGAGE_ACK: the drive's answer to ENGAGE; ``start_sample`` is the sample its first injection is for."""
+
     result: EngageResult
     channel: Channel | int
     lookahead: int
     start_sample: int
 
-    @classmethod
-    def from_signals(cls, s: dict[str, Any]) -> EngageAck:
-        return cls(_enum(EngageResult, s["result"], "result"), _channel(s["channel"]), s["lookahead"],
-                   s["start_sample"])
+    message: ClassVar[str] = "ENGAGE_ACK"
+    decoders: ClassVar[dict[str, Callable[[Any], Any]]] = {
+        "result": lambda v: _enum(EngageResult, v, "result"), "channel": _channel}
 
 
 @dataclass(frozen=True)
@@ -151,7 +153,10 @@ def _saturate(signals: dict[str, Any], names: tuple[str, ...]) -> dict[str, Any]
 
 @dataclass(frozen=True)
 class DriveStatus(_Frame):
+    """DRIVE_STATUS, once a revolution: the drive's state, its flags and its counters (saturated at 65535)."""
+
     message: ClassVar[str] = "DRIVE_STATUS"
+    counters: ClassVar[tuple[str, ...]] = ("late", "lost", "clamped")
     state: DriveState
     flags: StatusFlags
     late: int
@@ -163,7 +168,7 @@ class DriveStatus(_Frame):
             raise ParameterError("DriveStatus.flags", self.flags, "StatusFlags (bits 0..5)")
         s = {"state": self.state, "late": self.late, "lost": self.lost, "clamped": self.clamped}
         s.update({f"flag_{f.name.lower()}": int(f in StatusFlags(self.flags)) for f in StatusFlags})
-        return _saturate(s, ("late", "lost", "clamped"))
+        return _saturate(s, self.counters)
 
     @classmethod
     def from_signals(cls, s: dict[str, Any]) -> DriveStatus:
@@ -176,14 +181,12 @@ class Heartbeat(_Frame):
     """COMP_HEARTBEAT; ``state`` is the runtime's own state code."""
 
     message: ClassVar[str] = "COMP_HEARTBEAT"
+    counters: ClassVar[tuple[str, ...]] = ("late", "lost", "errors")
     state: int
     counter: int
     late: int
     lost: int
     errors: int
-
-    def signals(self) -> dict[str, Any]:
-        return _saturate(super().signals(), ("late", "lost", "errors"))
 
 
 @dataclass(frozen=True)

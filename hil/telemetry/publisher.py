@@ -62,9 +62,9 @@ class TelemetryPublisher:
     Parameters
     ----------
     session : zenoh.Session
-        Open session; it must outlive the publisher.
+        The open session its publishers are declared on (closing it ends them).
     station, drive : str
-        Lowercase ``[a-z0-9_-]+`` names.
+        The key's two names, lowercase ``[a-z0-9_-]+``.
     queue_size : int
         Capacity of the stream queue, >= 1.
 
