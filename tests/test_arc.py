@@ -202,8 +202,9 @@ def test_feedback_form_equals_expanded_controller(plant, info):
 
 def test_wiener_error_is_the_pes(model, info):
     # our reading of eq. (28): with G_hat = G the a priori error R_o D w_hat - theta . (G_hat D w_hat)_window
-    # is the PES itself when theta does not move
-    comp = ArcCompensator(info, L, model, periods=PERIODS, adapt="lms", n_q=16, shaping=None)
+    # is the PES itself when theta does not move. On the numpy reference, whose filter update a spy can see (the
+    # compiled block updates inside numba; it is held to the reference below)
+    comp = ArcCompensator(info, L, model, periods=PERIODS, adapt="lms", n_q=16, shaping=None, core="numpy")
     theta = np.random.default_rng(2).standard_normal(17)
     comp.theta = comp.filter.weights[:] = 3e-3 * theta / np.linalg.norm(theta)
     errors = []

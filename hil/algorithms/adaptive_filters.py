@@ -155,8 +155,9 @@ class InverseQrRls(_SequentialRls):
     ``g^{-1/2} L``, the new columns are
     ``T_{j+1}/T_j b_j - a_j/(T_j T_{j+1}) S_{j+1}`` and the gain is ``S_0 / T_0^2``.
 
-    ``core``: ``"compiled"`` (:func:`_qrrls_rows`, numba: every row of a block in one call) or
-    ``"numpy"`` (the reference it is tested against, equal to rounding).
+    ``core``: ``"compiled"`` (:func:`_qrrls_rows`, numba: every row of a block in one call, on
+    :attr:`upper` ``= L^T``) or ``"numpy"`` (the reference it is tested against, on ``L``; equal to
+    rounding). :attr:`sqrt_p` is ``L`` for both.
     """
 
     def __init__(self, n: int, forgetting: float = 1.0, delta: float = 100.0, core: str = "compiled"):
@@ -165,8 +166,25 @@ class InverseQrRls(_SequentialRls):
             raise ParameterError("core", core, " | ".join(CORES))
         self.core = core
         self.sqrt_p = np.eye(self.weights.size) * np.sqrt(self.delta)
+        self._dw = np.zeros(n)
         if core == "compiled":  # compile (or load from numba's cache) now, not on the first PES block
-            _qrrls_rows(self.sqrt_p.copy(), self.forgetting, np.zeros((1, n)), np.zeros(1), 1.0, np.zeros(n))
+            _qrrls_rows(self.upper.copy(), self.forgetting, np.zeros((1, n)), np.zeros(1), 1.0, np.zeros(n))
+
+    @property
+    def sqrt_p(self) -> np.ndarray:
+        """``L``, lower triangular, ``P = L L^T``."""
+        return self._lower if self.core == "numpy" else self.upper.T
+
+    @sqrt_p.setter
+    def sqrt_p(self, value: np.ndarray) -> None:
+        value = np.asarray(value, dtype=float)
+        if value.shape != (self.weights.size,) * 2 or np.any(np.triu(value, 1)):
+            raise ParameterError("sqrt_p", f"shape {value.shape}", f"lower triangular {self.weights.size} x "
+                                 f"{self.weights.size}")
+        if self.core == "numpy":
+            self._lower = value.copy()
+        else:
+            self.upper = np.ascontiguousarray(value.T)
 
     def update(self, regressor, error, step_size=None):
         if self.core == "numpy":
@@ -175,22 +193,23 @@ class InverseQrRls(_SequentialRls):
         e = np.ascontiguousarray(np.atleast_1d(np.asarray(error, dtype=float)))
         if x.shape[0] != e.shape[0]:
             raise ParameterError("error", f"{e.shape[0]} values", f"one per regressor row ({x.shape[0]})")
-        dw = np.zeros_like(self.weights)
-        _qrrls_rows(self.sqrt_p, self.forgetting, x, e, 1.0 if step_size is None else float(step_size), dw)
+        dw = self._dw
+        dw[:] = 0.0
+        _qrrls_rows(self.upper, self.forgetting, x, e, 1.0 if step_size is None else float(step_size), dw)
         self.weights += dw
-        return dw
+        return dw.copy()
 
     @property
     def p(self) -> np.ndarray:
         return self.sqrt_p @ self.sqrt_p.T
 
     def _gain(self, x):
-        b = self.sqrt_p / np.sqrt(self.forgetting)
+        b = self._lower / np.sqrt(self.forgetting)
         a = x @ b
         t = np.sqrt(1.0 + np.concatenate([np.cumsum((a * a)[::-1])[::-1], [0.0]]))
         s = np.zeros((b.shape[0], b.shape[1] + 1))
         s[:, :-1] = np.cumsum((b * a)[:, ::-1], axis=1)[:, ::-1]
-        self.sqrt_p = b * (t[1:] / t[:-1]) - s[:, 1:] * (a / (t[:-1] * t[1:]))
+        self._lower = b * (t[1:] / t[:-1]) - s[:, 1:] * (a / (t[:-1] * t[1:]))
         return s[:, 0] / t[0] ** 2
 
     def state(self):
@@ -198,45 +217,56 @@ class InverseQrRls(_SequentialRls):
 
     def set_state(self, state):
         super().set_state(state)
-        self.sqrt_p = np.asarray(state["sqrt_p"], dtype=float)
+        self.sqrt_p = state["sqrt_p"]
 
 
 @numba.njit(cache=True)
-def _qrrls_rows(sqrt_p: np.ndarray, forgetting: float, x: np.ndarray, e: np.ndarray, scale: float,
-                dw: np.ndarray) -> None:
-    """:meth:`InverseQrRls._gain` and the row loop of the update, row after row: ``sqrt_p`` and ``dw`` in place.
+def _upper_times(upper: np.ndarray, x: np.ndarray, scale: float, a: np.ndarray) -> None:
+    """``a = scale U x`` for upper-triangular ``U`` (``= scale x^T L``): rows are contiguous dot products
+    (on slices: their loop index is provably in range, so the loops compile without index checks)."""
+    for j in range(upper.shape[0]):
+        row, xs = upper[j, j:], x[j:]
+        acc = 0.0
+        for k in range(row.size):
+            acc += row[k] * xs[k]
+        a[j] = acc * scale
 
-    The same operations in the same order as the numpy reference (the reverse cumulative sums run from
-    the last column down, the dot products through BLAS as numpy's), so the two agree to rounding.
+
+@numba.njit(cache=True)
+def _qrrls_rows(upper: np.ndarray, forgetting: float, x: np.ndarray, e: np.ndarray, scale: float,
+                dw: np.ndarray) -> None:
+    """:meth:`InverseQrRls._gain` and the row loop of the update, row after row, on ``U = L^T``: ``upper``
+    and ``dw`` in place (``dw`` accumulates from its value on entry, as the reference's starts from zero).
+
+    The reference's closed form column by column from the last: ``s`` holds each row's running sum
+    ``S_{j+1}`` while column ``j`` is rotated, so the inner loops run over contiguous memory without a
+    dependency between iterations; zeros above ``L``'s diagonal are skipped (they stay zero).
     """
-    n = sqrt_p.shape[0]
-    root = np.sqrt(forgetting)
-    b = np.empty((n, n))
+    n = upper.shape[0]
+    inv_root = 1.0 / np.sqrt(forgetting)
     a = np.empty(n)
     t = np.empty(n + 1)
-    gain = np.empty(n)
-    ratio = np.empty(n)
-    coef = np.empty(n)
+    s = np.empty(n)
     for r in range(x.shape[0]):
-        for i in range(n):
-            for j in range(n):
-                b[i, j] = sqrt_p[i, j] / root
-        a[:] = np.dot(x[r], b)  # BLAS, as numpy's ``x @ b``
+        _upper_times(upper, x[r], inv_root, a)
         c = 0.0
         t[n] = 1.0
         for j in range(n - 1, -1, -1):
             c += a[j] * a[j]
             t[j] = np.sqrt(1.0 + c)
-        for j in range(n):  # the same quotients the inner loop used, computed once per column
-            ratio[j] = t[j + 1] / t[j]
-            coef[j] = a[j] / (t[j] * t[j + 1])
+        prior = 0.0  # the a priori error with the weight change of the rows before
         for i in range(n):
-            s_next = 0.0
-            for j in range(n - 1, -1, -1):
-                s_j = s_next + b[i, j] * a[j]
-                sqrt_p[i, j] = b[i, j] * ratio[j] - s_next * coef[j]
-                s_next = s_j
-            gain[i] = s_next / t[0] ** 2
-        prior = np.dot(dw, x[r])
+            prior += dw[i] * x[r, i]
+        step = scale * (e[r] - prior) / (t[0] * t[0])
+        s[:] = 0.0
+        for j in range(n - 1, -1, -1):
+            ratio = t[j + 1] / t[j]
+            coef = a[j] / (t[j] * t[j + 1])
+            aj = a[j]
+            row, sums = upper[j, j:], s[j:]
+            for k in range(row.size):
+                b = row[k] * inv_root
+                row[k] = b * ratio - sums[k] * coef
+                sums[k] += b * aj
         for i in range(n):
-            dw[i] += scale * gain[i] * (e[r] - prior)
+            dw[i] += step * s[i]

@@ -27,7 +27,7 @@ from hil.core import Channel, DriveInfo, ParameterError
 from hil.model.response import FrequencyResponse
 
 from .adaptive_filters import InverseQrRls, Nlms
-from .arc_core import ArcSignals
+from .arc_core import FROZEN, NLMS, QRRLS, Adaptation, ArcSignals
 from .base import Compensator, Injection
 from .dsp import Ring, ShapedQuantiser, noise_shaping_filter
 from .margins import MARGIN_FLOOR, LoopFamily, MarginGuard, checked_floor
@@ -44,7 +44,8 @@ from .repetitive_filters import InternalModel, PlantFilter, RepetitiveFilter
 
 ADAPT = ("none", "lms", "qrrls")
 ROTATION_Q0 = (0.1, 0.8, 0.1)  # q0 of eq. (33) for the rotation period (default q)
-PENALTY_ROWS = 5  # data rows of the inverse QR-RLS per pseudo-row of the margin penalty
+PENALTY_ROWS = 5  # data rows of the inverse QR-RLS per pseudo-row of the margin penalty (at most one a block)
+_NO_UPPER = np.zeros((1, 1))
 #: (scale of the auto learning gains, Hann half-span of the rotation period's q or None: ROTATION_Q0),
 #: tried in turn until the design's margins meet the floor (ours; untuned-a's commissioned model passes
 #: at (0.25, 8): 29.65 deg worst corner, against 28.54 deg with the auto design)
@@ -124,7 +125,7 @@ class ArcCompensator(Compensator):
         ``step_size`` in (0, 1] scales its change)
     n_q : order ``N_Q >= 0`` of ``Q`` (``N_Q + 1`` coefficients)
     rows_per_update : the adaptive filter sees the last ``rows_per_update`` regressor rows of
-        each block (``None``: all); fewer rows cut the inverse QR-RLS cost (O(N_Q^2) per row)
+        each chunk (``None``: all); fewer rows cut the inverse QR-RLS cost (O(N_Q^2) per row)
         at the price of a slower, noisier estimate of the same Wiener solution
     q_bound : radius of the coefficient ball (``||theta||_2``, DAC units per track);
         default ten times the peak gain ``max |K_o(e^jw)|`` of the repetitive part
@@ -132,8 +133,9 @@ class ArcCompensator(Compensator):
     margin_weight, margin_band_hz : ``rho >= 0`` and ``(f1, f2)`` [Hz] of the margin penalty of the
         inverse QR-RLS (ours): it minimises ``E e^2 + rho (E psi^2 / p) theta^T P theta`` with
         ``theta^T P theta`` the mean of ``|G_hat D Q|^2`` over ``f1..f2`` (``p = tr P / (N_Q + 1)``),
-        fed as pseudo-rows with desired value 0, one per 5 data rows in turn. The unpenalised Wiener
-        ``Q`` trades margins for variance (waterbed: it raises ``|zeta|`` around the crossover);
+        fed as pseudo-rows with desired value 0, in turn, at most one a block (sized for its >= 5 data
+        rows). The unpenalised Wiener ``Q`` trades margins for variance (waterbed: it raises ``|zeta|``
+        around the crossover);
         defaults 0.15 and ``(fs/24, fs/6)`` (390-1560 Hz): on perez2008 at ``L = 5`` the adapted
         ``Q`` then keeps a phase margin of about 30.6 deg (22-25 deg without), for 3 % more 3-sigma
     saturation_backoff : factor in (0, 1] applied to ``theta`` per saturation report
@@ -141,7 +143,7 @@ class ArcCompensator(Compensator):
         first, :func:`~.margins.uncertainty_corners`), or None: no margin check or guard
     margin_floor : ``(gain margin dB, phase margin deg)`` the loop must exceed on every model
     margin_check_revolutions : revolutions between admissions of the adapted ``Q`` (integer >= 1)
-    core : ``"compiled"``: the signal path (:mod:`.arc_core`) and the inverse QR-RLS's row loop in numba;
+    core : ``"compiled"``: each PES block in one numba call (:mod:`.arc_core`: signal path and filter update);
         ``"numpy"``: the reference (:mod:`.repetitive_filters`, numpy), equal to rounding
     """
 
@@ -233,7 +235,7 @@ class ArcCompensator(Compensator):
                                                  else (None, None, None))
         self._dw, self._psi = (Ring(taps + c), Ring(taps + c)) if reference else (None, None)
         self._signals = None if reference else ArcSignals(self.design, plant, taps, c, self.limit, self._quantiser)
-        self._phi, self._error = np.empty((c, taps)), np.empty(c)  # the compiled path's chunk rows
+        self._powers = np.zeros(3)  # the compiled block's running means: w_hat, psi, error
         self.saturations = 0
         self.clipped = 0
         self._next: int | None = None
@@ -363,34 +365,49 @@ class ArcCompensator(Compensator):
 
     # ------------------------------------------------------------------ loop
     def process(self, first_sample: int, pes: np.ndarray) -> Injection:
+        """The block's injection, chunk after chunk (each computable at once); the adaptive filter updates per
+        chunk, and ``theta``, the ``Q`` applied, once per block: bounded, then applied or admitted."""
         pes = np.asarray(pes, dtype=float)
         if not np.all(np.isfinite(pes)):
             raise ParameterError("pes", pes[~np.isfinite(pes)][:3].tolist(), "finite values [track]")
         if self._next != first_sample:  # first block or a gap: restart the signals, keep theta
             self._reset_signals()
-        out = np.empty(pes.size)
-        for i in range(0, pes.size, self.max_chunk):
-            out[i:i + self.max_chunk] = self._chunk(pes[i:i + self.max_chunk])
+        if self._signals is None:
+            out = np.empty(pes.size)
+            rows = samples = 0
+            for i in range(0, pes.size, self.max_chunk):
+                out[i:i + self.max_chunk], r, n = self._chunk_reference(pes[i:i + self.max_chunk])
+                rows, samples = rows + r, samples + n
+        else:
+            out, rows, samples = self._block_compiled(pes)
+        if samples:
+            self._block_updated(rows, samples)
         self._next = first_sample + pes.size
         return Injection(self.channel, first_sample + self.lookahead, out)
 
-    def _chunk(self, y: np.ndarray) -> np.ndarray:
-        if self._signals is None:
-            return self._chunk_reference(y)
-        n = y.size
-        phi, error = self._phi[:n], self._error[:n]
-        v = self._signals.chunk(y, self.theta, None if self.filter is None else self.filter.weights, phi, error)
-        w2, psi2, e2, clipped = self._signals.sums
-        self.clipped += int(clipped)
-        self._w_power += 0.01 * (w2 / n - self._w_power)
-        if self.filter is not None:
-            self._psi_power += 0.01 * (psi2 / n - self._psi_power)
-            self._error_power += 0.01 * (e2 / n - self._error_power)
-            self._update(phi, error, n)
-        return v
+    def _adaptation(self) -> Adaptation | None:
+        """The adaptive filter as the compiled block sees it."""
+        f = self.filter
+        if f is None:
+            return None
+        if self.frozen:
+            return Adaptation(FROZEN, f.weights, _NO_UPPER)
+        rows = self.rows_per_update or 0
+        if isinstance(f, InverseQrRls):
+            return Adaptation(QRRLS, f.weights, f.upper, f.forgetting, self._rls_scale, rows)
+        return Adaptation(NLMS, f.weights, _NO_UPPER, rows=rows, step_size=f.step_size, eps=f.eps)
 
-    def _chunk_reference(self, y: np.ndarray) -> np.ndarray:
-        """:meth:`_chunk` in numpy, on :mod:`.repetitive_filters` (the compiled path is tested against it)."""
+    def _block_compiled(self, pes: np.ndarray) -> tuple[np.ndarray, int, int]:
+        powers = self._powers
+        powers[:] = (self._w_power, self._psi_power, self._error_power)
+        v, rows, samples, clipped = self._signals.block(pes, self.theta, self.max_chunk, self._adaptation(), powers)
+        self._w_power, self._psi_power, self._error_power = (float(x) for x in powers)
+        self.clipped += clipped
+        return v, rows, samples
+
+    def _chunk_reference(self, y: np.ndarray) -> tuple[np.ndarray, int, int]:
+        """One chunk in numpy, on :mod:`.repetitive_filters` (the compiled block is tested against it):
+        ``(v, rows updated, samples updated)``."""
         n, taps = y.size, self.n_q + 1
         w_hat = y - self._g_est.output(n)  # estimator, Fig. 3
         v_o = -self._k_o.step(w_hat)
@@ -406,34 +423,34 @@ class ArcCompensator(Compensator):
             v = self._quantiser.step(v)  # the value the drive applies: the estimator's input
         self._g_est.push(v)
         self._w_power += 0.01 * (float(np.mean(w_hat * w_hat)) - self._w_power)
-        if self.filter is not None:
-            desired = w_hat + self._g_rep.output(n)  # R_o D w_hat, eq. (28)
-            self._g_rep.push(v_o)
-            psi = self._g_reg.output(n)  # G_hat D w_hat
-            self._g_reg.push(dw)
-            self._psi.push(psi)
-            phi = self._psi.window(start, n, taps)
-            self._psi_power += 0.01 * (float(np.mean(psi * psi)) - self._psi_power)
-            error = desired - phi @ self.filter.weights
-            self._error_power += 0.01 * (float(np.mean(error * error)) - self._error_power)
-            self._update(phi, error, n)
-        return v
-
-    def _update(self, phi: np.ndarray, error: np.ndarray, n: int) -> None:
-        """The adaptive filter's update from the chunk's regressor rows (eq. 28), then :meth:`_adapted`."""
+        if self.filter is None:
+            return v, 0, 0
+        desired = w_hat + self._g_rep.output(n)  # R_o D w_hat, eq. (28)
+        self._g_rep.push(v_o)
+        psi = self._g_reg.output(n)  # G_hat D w_hat
+        self._g_reg.push(dw)
+        self._psi.push(psi)
+        phi = self._psi.window(start, n, taps)
+        self._psi_power += 0.01 * (float(np.mean(psi * psi)) - self._psi_power)
+        error = desired - phi @ self.filter.weights
+        self._error_power += 0.01 * (float(np.mean(error * error)) - self._error_power)
         if self.frozen or not np.all(np.isfinite(error)):
-            return
+            return v, 0, 0
         rows = slice(None) if self.rows_per_update is None else slice(-self.rows_per_update, None)
         if isinstance(self.filter, InverseQrRls):
-            self.filter.update(phi[rows], error[rows], self._rls_scale)
-            if self._penalty is not None:
-                self._penalty_rows_due += phi[rows].shape[0]
-                if self._penalty_rows_due >= PENALTY_ROWS:
-                    self._penalise(self._penalty_rows_due)
-                    self._penalty_rows_due = 0
+            self.filter.update(phi[rows], error[rows], self._rls_scale)  # eq. (28)
         else:
             self.filter.update(phi[rows], error[rows])
-        self._adapted(n)
+        return v, phi[rows].shape[0], n
+
+    def _block_updated(self, rows: int, samples: int) -> None:
+        """After a block's updates: the margin penalty's pseudo-row when due, then :meth:`_adapted`."""
+        if self._penalty is not None and isinstance(self.filter, InverseQrRls):
+            self._penalty_rows_due += rows
+            if self._penalty_rows_due >= PENALTY_ROWS:
+                self._penalise(self._penalty_rows_due)
+                self._penalty_rows_due = 0
+        self._adapted(samples)
 
     def _adapted(self, samples: int) -> None:
         """After an update: bound the filter's estimate and apply it, or (guarded) admit it over revolutions.

@@ -1,14 +1,16 @@
-"""ARC's signal path for one chunk, compiled (numba): the estimator, ``K_o``, ``D``, the regressor and ``Q``.
+"""ARC's PES block, compiled (numba): per chunk the estimator, ``K_o``, ``D``, the regressor, ``Q`` and the update.
 
 The same computation as :class:`~.arc.ArcCompensator`'s reference path (:mod:`.repetitive_filters`: ring
 buffers and block state spaces, a dozen numpy calls per chunk), phase by phase in the same order, with
 every ring in one flat buffer indexed by absolute sample (all of them advance by the chunk together) and
-each state space run sample by sample: equal to rounding. What changes ``theta`` (the inverse QR-RLS
-update, the bounds, the margin guard) stays in :class:`~.arc.ArcCompensator`.
+each state space run sample by sample: equal to rounding. Each chunk's rows update the adaptive filter's
+weights here (inverse QR-RLS or NLMS); what changes ``theta`` once per block (the bounds, the margin
+penalty, the margin guard) stays in :class:`~.arc.ArcCompensator`. See ``docs/arc.md`` ("Cost").
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numba
@@ -16,6 +18,7 @@ import numpy as np
 
 from hil.model.rational import sos_state_space
 
+from .adaptive_filters import _qrrls_rows
 from .dsp import _shaped_rounding
 
 if TYPE_CHECKING:
@@ -50,17 +53,20 @@ class ArcSignals:
         self.delay, self.ntaps, self.stages, self.limit = plant.delay, int(taps), len(stages), float(limit)
         self.quantiser = quantiser
         self.count = 0
-        self.sums = np.zeros(4)  # sum w_hat^2, psi^2, error^2; samples clipped
+        self.sums = np.zeros(4)  # a chunk's sum w_hat^2, psi^2, error^2; samples clipped
+        self.phi, self.error = np.empty((c, taps)), np.empty(c)  # a chunk's regressor rows and errors
+        self.counts = np.zeros(3, dtype=np.int64)  # a block's rows updated, samples updated, samples clipped
         self._compile()
 
     def _compile(self) -> None:
         """Compile (or load from numba's cache) now, on copies of the state: not on the first PES block, where
         a compilation of seconds would trip a real-time drive's watchdog."""
         one, w, scratch = np.zeros(1), np.zeros(self.ntaps), np.zeros(0)
-        _arc_chunk(one, 0, self.mem.copy(), self.off, self.cap, self.taps, self.toff, self.tlen, self.tlag,
+        _arc_block(one, 0, 1, self.mem.copy(), self.off, self.cap, self.taps, self.toff, self.tlen, self.tlag,
                    *self.plant, self.x_plant.copy(), *self.g_plus_inv, self.x_gpi.copy(), self.stages, self.delay,
-                   self.ntaps, w, w, True, self.limit, False, False, scratch, scratch, 1.0, 0.0, scratch, np.zeros(1),
-                   np.zeros((1, self.ntaps)), np.zeros(1), np.zeros(4))
+                   self.ntaps, w, self.limit, False, False, scratch, scratch, 1.0, 0.0, scratch, np.zeros(1),
+                   self.phi.copy(), self.error.copy(), np.zeros(4), QRRLS, w.copy(), np.eye(self.ntaps), 1.0, 1.0,
+                   0, 0.0, 1.0, np.zeros(3), np.zeros(3, dtype=np.int64))
 
     def reset(self) -> None:
         self.mem[:] = 0.0
@@ -68,26 +74,50 @@ class ArcSignals:
         self.x_gpi[:] = 0.0
         self.count = 0
 
-    def chunk(self, y: np.ndarray, theta: np.ndarray, weights: np.ndarray | None, phi: np.ndarray,
-              error: np.ndarray) -> np.ndarray:
-        """Injection ``v`` for the PES chunk ``y`` with ``Q = theta``; with ``weights`` (adapting) also the
-        regressor rows ``phi`` and the error against ``weights`` (filled in place). :attr:`sums` holds the
-        chunk's sums of squares and its clipped count."""
+    def block(self, y: np.ndarray, theta: np.ndarray, max_chunk: int, adapt: Adaptation | None,
+              powers: np.ndarray) -> tuple[np.ndarray, int, int, int]:
+        """Injection ``v`` for the PES block ``y`` with ``Q = theta``, chunk after chunk of ``max_chunk``; with
+        ``adapt`` also each chunk's regressor rows, error and update of the adaptive filter's weights (in place).
+        ``powers`` (``w_hat``, ``psi``, error) are the per-chunk running means, updated in place.
+
+        Returns ``(v, rows updated, samples of the chunks updated, samples clipped)``.
+        """
         n = y.size
         q = self.quantiser
         shaped = q is not None and q.c.size > 0
         dither = q.rng.random(n) - 0.5 if shaped else np.zeros(0)
         v = np.empty(n)
-        adapt = weights is not None
-        _arc_chunk(np.ascontiguousarray(y, dtype=float), self.count, self.mem, self.off, self.cap, self.taps,
-                   self.toff, self.tlen, self.tlag, *self.plant, self.x_plant, *self.g_plus_inv, self.x_gpi,
-                   self.stages, self.delay, self.ntaps, np.ascontiguousarray(theta, dtype=float),
-                   np.ascontiguousarray(weights if adapt else theta, dtype=float), adapt, self.limit,
-                   q is not None, shaped, q.c if shaped else np.zeros(0), q.past if shaped else np.zeros(0),
-                   q.lsb if q is not None else 1.0, q.top if q is not None else 0.0, dither, v, phi, error,
-                   self.sums)
+        a = _NO_ADAPTATION if adapt is None else adapt
+        _arc_block(np.ascontiguousarray(y, dtype=float), self.count, max_chunk, self.mem, self.off, self.cap,
+                   self.taps, self.toff, self.tlen, self.tlag, *self.plant, self.x_plant, *self.g_plus_inv,
+                   self.x_gpi, self.stages, self.delay, self.ntaps, np.ascontiguousarray(theta, dtype=float),
+                   self.limit, q is not None, shaped, q.c if shaped else np.zeros(0),
+                   q.past if shaped else np.zeros(0), q.lsb if q is not None else 1.0,
+                   q.top if q is not None else 0.0, dither, v, self.phi, self.error, self.sums,
+                   a.mode, a.weights, a.upper, a.forgetting, a.scale, a.rows, a.step_size, a.eps, powers,
+                   self.counts)
         self.count += n
-        return v
+        return v, int(self.counts[0]), int(self.counts[1]), int(self.counts[2])
+
+
+@dataclass(frozen=True)
+class Adaptation:
+    """What :meth:`ArcSignals.block` needs to update ``Q``'s adaptive filter: ``mode`` 0 frozen, 1 normalised
+    LMS (``step_size``, ``eps``), 2 inverse QR-RLS (``upper``, ``forgetting``, ``scale``); ``rows`` the last
+    rows of each chunk it sees (0: all); ``weights`` and ``upper`` are the filter's own, updated in place."""
+
+    mode: int
+    weights: np.ndarray
+    upper: np.ndarray
+    forgetting: float = 1.0
+    scale: float = 1.0
+    rows: int = 0
+    step_size: float = 0.0
+    eps: float = 1.0
+
+
+FROZEN, NLMS, QRRLS = 0, 1, 2
+_NO_ADAPTATION = Adaptation(-1, np.zeros(1), np.zeros((1, 1)))
 
 
 def _flat_state_space(sos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -220,3 +250,43 @@ def _arc_chunk(y, s0, mem, off, cap, taps, toff, tlen, tlag, pa, pb, pc, pd, xp,
         error[t] = acc
         e2 += acc * acc
     sums[1], sums[2] = psi2, e2
+
+
+@numba.njit(cache=True)
+def _arc_block(y, s0, max_chunk, mem, off, cap, taps, toff, tlen, tlag, pa, pb, pc, pd, xp, ga, gb, gc, gd, xg,
+               stages, delay, ntaps, theta, limit, quantise, shaped, qc, qpast, lsb, top, dither, v, phi, error,
+               sums, mode, weights, upper, forgetting, scale, rows, step_size, eps, powers, counts):
+    """The chunks of a block: each one's signal path (:func:`_arc_chunk`), running means and update."""
+    adapt = mode >= 0
+    counts[:] = 0
+    dw = np.zeros(ntaps)
+    for i in range(0, y.size, max_chunk):
+        n = min(max_chunk, y.size - i)
+        chunk_dither = dither[i:i + n] if shaped else dither
+        _arc_chunk(y[i:i + n], s0 + i, mem, off, cap, taps, toff, tlen, tlag, pa, pb, pc, pd, xp, ga, gb, gc, gd,
+                   xg, stages, delay, ntaps, theta, weights, adapt, limit, quantise, shaped, qc, qpast, lsb, top,
+                   chunk_dither, v[i:i + n], phi, error, sums)
+        counts[2] += int(sums[3])
+        powers[0] += 0.01 * (sums[0] / n - powers[0])
+        if not adapt:
+            continue
+        powers[1] += 0.01 * (sums[1] / n - powers[1])
+        powers[2] += 0.01 * (sums[2] / n - powers[2])
+        if mode == FROZEN or not np.all(np.isfinite(error[:n])):
+            continue
+        first = 0 if rows == 0 else max(0, n - rows)
+        if mode == QRRLS:
+            dw[:] = 0.0
+            _qrrls_rows(upper, forgetting, phi[first:n], error[first:n], scale, dw)
+            for k in range(ntaps):
+                weights[k] += dw[k]
+        else:  # normalised LMS, its block form: the rows' changes summed
+            for r in range(first, n):
+                norm = eps
+                for k in range(ntaps):
+                    norm += phi[r, k] * phi[r, k]
+                g = step_size * error[r] / norm
+                for k in range(ntaps):
+                    weights[k] += g * phi[r, k]
+        counts[0] += n - first
+        counts[1] += n
