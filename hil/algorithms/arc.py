@@ -27,7 +27,7 @@ from hil.core import Channel, DriveInfo, ParameterError
 from hil.model.response import FrequencyResponse
 
 from .adaptive_filters import InverseQrRls, Nlms
-from .arc_core import FROZEN, NLMS, QRRLS, Adaptation, ArcSignals
+from .arc_core import FROZEN, NLMS, PENALTY_ROWS, QRRLS, Adaptation, ArcSignals
 from .base import Compensator, Injection
 from .dsp import Ring, ShapedQuantiser, noise_shaping_filter
 from .margins import MARGIN_FLOOR, LoopFamily, MarginGuard, checked_floor
@@ -44,7 +44,6 @@ from .repetitive_filters import InternalModel, PlantFilter, RepetitiveFilter
 
 ADAPT = ("none", "lms", "qrrls")
 ROTATION_Q0 = (0.1, 0.8, 0.1)  # q0 of eq. (33) for the rotation period (default q)
-PENALTY_ROWS = 5  # data rows of the inverse QR-RLS per pseudo-row of the margin penalty (at most one a block)
 _NO_UPPER = np.zeros((1, 1))
 #: (scale of the auto learning gains, Hann half-span of the rotation period's q or None: ROTATION_Q0),
 #: tried in turn until the design's margins meet the floor (ours; untuned-a's commissioned model passes
@@ -133,9 +132,8 @@ class ArcCompensator(Compensator):
     margin_weight, margin_band_hz : ``rho >= 0`` and ``(f1, f2)`` [Hz] of the margin penalty of the
         inverse QR-RLS (ours): it minimises ``E e^2 + rho (E psi^2 / p) theta^T P theta`` with
         ``theta^T P theta`` the mean of ``|G_hat D Q|^2`` over ``f1..f2`` (``p = tr P / (N_Q + 1)``),
-        fed as pseudo-rows with desired value 0, in turn, at most one a block (sized for its >= 5 data
-        rows). The unpenalised Wiener ``Q`` trades margins for variance (waterbed: it raises ``|zeta|``
-        around the crossover);
+        fed as pseudo-rows with desired value 0, one per 5 data rows in turn. The unpenalised Wiener
+        ``Q`` trades margins for variance (waterbed: it raises ``|zeta|`` around the crossover);
         defaults 0.15 and ``(fs/24, fs/6)`` (390-1560 Hz): on perez2008 at ``L = 5`` the adapted
         ``Q`` then keeps a phase margin of about 30.6 deg (22-25 deg without), for 3 % more 3-sigma
     saturation_backoff : factor in (0, 1] applied to ``theta`` per saturation report
@@ -217,8 +215,7 @@ class ArcCompensator(Compensator):
             self.filter = None
         self.theta = np.zeros(taps)
         self._penalty = self._penalty_rows(plant, margin_weight, margin_band_hz)
-        self._penalty_next = 0
-        self._penalty_rows_due = 0
+        self._penalty_state = np.zeros(2, dtype=np.int64)  # the next pseudo-row, data rows since the last
         self._psi_power = 0.0
         # blocks computable at once: G_hat looks back >= delay samples, each R_k loop >= t_lag
         self.max_chunk = c = min(plant.delay, *(s.t_lag for s in self.design.stages))
@@ -303,11 +300,17 @@ class ArcCompensator(Compensator):
         return (u[:, keep] * np.sqrt(lam[keep])).T
 
     def _penalise(self, rows: int) -> None:
-        """One pseudo-row of the margin penalty, sized for the ``rows`` data rows since the last one."""
-        j = self._penalty_next
-        self._penalty_next = (j + 1) % self._penalty.shape[0]
-        row = self._penalty[j] * np.sqrt(self._penalty.shape[0] * rows * self.margin_weight * self._psi_power)
+        """After ``rows`` data rows: the margin penalty's pseudo-row once ``PENALTY_ROWS`` have passed since the
+        last one, sized for them (the reference's; the compiled block does the same)."""
+        state = self._penalty_state
+        state[1] += rows
+        if state[1] < PENALTY_ROWS:
+            return
+        j = int(state[0])
+        state[0] = (j + 1) % self._penalty.shape[0]
+        row = self._penalty[j] * np.sqrt(self._penalty.shape[0] * state[1] * self.margin_weight * self._psi_power)
         self.filter.update(row[None, :], np.array([-row @ self.filter.weights]), self._rls_scale)
+        state[1] = 0
 
     # ------------------------------------------------------------------ state
     def _reset_signals(self) -> None:
@@ -374,14 +377,14 @@ class ArcCompensator(Compensator):
             self._reset_signals()
         if self._signals is None:
             out = np.empty(pes.size)
-            rows = samples = 0
+            samples = 0
             for i in range(0, pes.size, self.max_chunk):
-                out[i:i + self.max_chunk], r, n = self._chunk_reference(pes[i:i + self.max_chunk])
-                rows, samples = rows + r, samples + n
+                out[i:i + self.max_chunk], n = self._chunk_reference(pes[i:i + self.max_chunk])
+                samples += n
         else:
-            out, rows, samples = self._block_compiled(pes)
+            out, samples = self._block_compiled(pes)
         if samples:
-            self._block_updated(rows, samples)
+            self._adapted(samples)
         self._next = first_sample + pes.size
         return Injection(self.channel, first_sample + self.lookahead, out)
 
@@ -394,20 +397,23 @@ class ArcCompensator(Compensator):
             return Adaptation(FROZEN, f.weights, _NO_UPPER)
         rows = self.rows_per_update or 0
         if isinstance(f, InverseQrRls):
-            return Adaptation(QRRLS, f.weights, f.upper, f.forgetting, self._rls_scale, rows)
+            if self._penalty is None:
+                return Adaptation(QRRLS, f.weights, f.upper, f.forgetting, self._rls_scale, rows)
+            return Adaptation(QRRLS, f.weights, f.upper, f.forgetting, self._rls_scale, rows, penalty=self._penalty,
+                              penalty_weight=self.margin_weight, penalty_state=self._penalty_state)
         return Adaptation(NLMS, f.weights, _NO_UPPER, rows=rows, step_size=f.step_size, eps=f.eps)
 
-    def _block_compiled(self, pes: np.ndarray) -> tuple[np.ndarray, int, int]:
+    def _block_compiled(self, pes: np.ndarray) -> tuple[np.ndarray, int]:
         powers = self._powers
         powers[:] = (self._w_power, self._psi_power, self._error_power)
-        v, rows, samples, clipped = self._signals.block(pes, self.theta, self.max_chunk, self._adaptation(), powers)
+        v, samples, clipped = self._signals.block(pes, self.theta, self.max_chunk, self._adaptation(), powers)
         self._w_power, self._psi_power, self._error_power = (float(x) for x in powers)
         self.clipped += clipped
-        return v, rows, samples
+        return v, samples
 
-    def _chunk_reference(self, y: np.ndarray) -> tuple[np.ndarray, int, int]:
+    def _chunk_reference(self, y: np.ndarray) -> tuple[np.ndarray, int]:
         """One chunk in numpy, on :mod:`.repetitive_filters` (the compiled block is tested against it):
-        ``(v, rows updated, samples updated)``."""
+        ``(v, samples updated)``."""
         n, taps = y.size, self.n_q + 1
         w_hat = y - self._g_est.output(n)  # estimator, Fig. 3
         v_o = -self._k_o.step(w_hat)
@@ -424,7 +430,7 @@ class ArcCompensator(Compensator):
         self._g_est.push(v)
         self._w_power += 0.01 * (float(np.mean(w_hat * w_hat)) - self._w_power)
         if self.filter is None:
-            return v, 0, 0
+            return v, 0
         desired = w_hat + self._g_rep.output(n)  # R_o D w_hat, eq. (28)
         self._g_rep.push(v_o)
         psi = self._g_reg.output(n)  # G_hat D w_hat
@@ -435,22 +441,15 @@ class ArcCompensator(Compensator):
         error = desired - phi @ self.filter.weights
         self._error_power += 0.01 * (float(np.mean(error * error)) - self._error_power)
         if self.frozen or not np.all(np.isfinite(error)):
-            return v, 0, 0
+            return v, 0
         rows = slice(None) if self.rows_per_update is None else slice(-self.rows_per_update, None)
         if isinstance(self.filter, InverseQrRls):
             self.filter.update(phi[rows], error[rows], self._rls_scale)  # eq. (28)
+            if self._penalty is not None:
+                self._penalise(phi[rows].shape[0])
         else:
             self.filter.update(phi[rows], error[rows])
-        return v, phi[rows].shape[0], n
-
-    def _block_updated(self, rows: int, samples: int) -> None:
-        """After a block's updates: the margin penalty's pseudo-row when due, then :meth:`_adapted`."""
-        if self._penalty is not None and isinstance(self.filter, InverseQrRls):
-            self._penalty_rows_due += rows
-            if self._penalty_rows_due >= PENALTY_ROWS:
-                self._penalise(self._penalty_rows_due)
-                self._penalty_rows_due = 0
-        self._adapted(samples)
+        return v, n
 
     def _adapted(self, samples: int) -> None:
         """After an update: bound the filter's estimate and apply it, or (guarded) admit it over revolutions.

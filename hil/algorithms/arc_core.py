@@ -10,7 +10,7 @@ penalty, the margin guard) stays in :class:`~.arc.ArcCompensator`. See ``docs/ar
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numba
@@ -55,7 +55,7 @@ class ArcSignals:
         self.count = 0
         self.sums = np.zeros(4)  # a chunk's sum w_hat^2, psi^2, error^2; samples clipped
         self.phi, self.error = np.empty((c, taps)), np.empty(c)  # a chunk's regressor rows and errors
-        self.counts = np.zeros(3, dtype=np.int64)  # a block's rows updated, samples updated, samples clipped
+        self.counts = np.zeros(2, dtype=np.int64)  # a block's samples updated, samples clipped
         self._compile()
 
     def _compile(self) -> None:
@@ -66,7 +66,8 @@ class ArcSignals:
                    *self.plant, self.x_plant.copy(), *self.g_plus_inv, self.x_gpi.copy(), self.stages, self.delay,
                    self.ntaps, w, self.limit, False, False, scratch, scratch, 1.0, 0.0, scratch, np.zeros(1),
                    self.phi.copy(), self.error.copy(), np.zeros(4), QRRLS, w.copy(), np.eye(self.ntaps), 1.0, 1.0,
-                   0, 0.0, 1.0, np.zeros(3), np.zeros(3, dtype=np.int64))
+                   0, 0.0, 1.0, np.zeros((1, self.ntaps)), 0.0, np.zeros(2, dtype=np.int64), np.zeros(3),
+                   np.zeros(2, dtype=np.int64))
 
     def reset(self) -> None:
         self.mem[:] = 0.0
@@ -75,12 +76,12 @@ class ArcSignals:
         self.count = 0
 
     def block(self, y: np.ndarray, theta: np.ndarray, max_chunk: int, adapt: Adaptation | None,
-              powers: np.ndarray) -> tuple[np.ndarray, int, int, int]:
+              powers: np.ndarray) -> tuple[np.ndarray, int, int]:
         """Injection ``v`` for the PES block ``y`` with ``Q = theta``, chunk after chunk of ``max_chunk``; with
         ``adapt`` also each chunk's regressor rows, error and update of the adaptive filter's weights (in place).
         ``powers`` (``w_hat``, ``psi``, error) are the per-chunk running means, updated in place.
 
-        Returns ``(v, rows updated, samples of the chunks updated, samples clipped)``.
+        Returns ``(v, samples of the chunks updated, samples clipped)``.
         """
         n = y.size
         q = self.quantiser
@@ -94,17 +95,22 @@ class ArcSignals:
                    self.limit, q is not None, shaped, q.c if shaped else np.zeros(0),
                    q.past if shaped else np.zeros(0), q.lsb if q is not None else 1.0,
                    q.top if q is not None else 0.0, dither, v, self.phi, self.error, self.sums,
-                   a.mode, a.weights, a.upper, a.forgetting, a.scale, a.rows, a.step_size, a.eps, powers,
-                   self.counts)
+                   a.mode, a.weights, a.upper, a.forgetting, a.scale, a.rows, a.step_size, a.eps, a.penalty,
+                   a.penalty_weight, a.penalty_state, powers, self.counts)
         self.count += n
-        return v, int(self.counts[0]), int(self.counts[1]), int(self.counts[2])
+        return v, int(self.counts[0]), int(self.counts[1])
+
+
+_NO_PENALTY = np.zeros((0, 1))
 
 
 @dataclass(frozen=True)
 class Adaptation:
     """What :meth:`ArcSignals.block` needs to update ``Q``'s adaptive filter: ``mode`` 0 frozen, 1 normalised
-    LMS (``step_size``, ``eps``), 2 inverse QR-RLS (``upper``, ``forgetting``, ``scale``); ``rows`` the last
-    rows of each chunk it sees (0: all); ``weights`` and ``upper`` are the filter's own, updated in place."""
+    LMS (``step_size``, ``eps``), 2 inverse QR-RLS (``upper``, ``forgetting``, ``scale``, and the margin
+    penalty's pseudo-rows ``penalty`` with ``penalty_weight``, ``penalty_state`` = [next row, data rows
+    since the last]); ``rows`` the last rows of each chunk it sees (0: all); ``weights``, ``upper`` and
+    ``penalty_state`` are the compensator's own, updated in place."""
 
     mode: int
     weights: np.ndarray
@@ -114,9 +120,13 @@ class Adaptation:
     rows: int = 0
     step_size: float = 0.0
     eps: float = 1.0
+    penalty: np.ndarray = field(default_factory=lambda: _NO_PENALTY)
+    penalty_weight: float = 0.0
+    penalty_state: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=np.int64))
 
 
 FROZEN, NLMS, QRRLS = 0, 1, 2
+PENALTY_ROWS = 5  # data rows of the inverse QR-RLS per pseudo-row of the margin penalty
 _NO_ADAPTATION = Adaptation(-1, np.zeros(1), np.zeros((1, 1)))
 
 
@@ -255,8 +265,10 @@ def _arc_chunk(y, s0, mem, off, cap, taps, toff, tlen, tlag, pa, pb, pc, pd, xp,
 @numba.njit(cache=True)
 def _arc_block(y, s0, max_chunk, mem, off, cap, taps, toff, tlen, tlag, pa, pb, pc, pd, xp, ga, gb, gc, gd, xg,
                stages, delay, ntaps, theta, limit, quantise, shaped, qc, qpast, lsb, top, dither, v, phi, error,
-               sums, mode, weights, upper, forgetting, scale, rows, step_size, eps, powers, counts):
-    """The chunks of a block: each one's signal path (:func:`_arc_chunk`), running means and update."""
+               sums, mode, weights, upper, forgetting, scale, rows, step_size, eps, penalty, penalty_weight,
+               penalty_state, powers, counts):
+    """The chunks of a block: each one's signal path (:func:`_arc_chunk`), running means and update (with the
+    margin penalty's pseudo-row once ``PENALTY_ROWS`` data rows have passed, sized for them)."""
     adapt = mode >= 0
     counts[:] = 0
     dw = np.zeros(ntaps)
@@ -266,7 +278,7 @@ def _arc_block(y, s0, max_chunk, mem, off, cap, taps, toff, tlen, tlag, pa, pb, 
         _arc_chunk(y[i:i + n], s0 + i, mem, off, cap, taps, toff, tlen, tlag, pa, pb, pc, pd, xp, ga, gb, gc, gd,
                    xg, stages, delay, ntaps, theta, weights, adapt, limit, quantise, shaped, qc, qpast, lsb, top,
                    chunk_dither, v[i:i + n], phi, error, sums)
-        counts[2] += int(sums[3])
+        counts[1] += int(sums[3])
         powers[0] += 0.01 * (sums[0] / n - powers[0])
         if not adapt:
             continue
@@ -280,6 +292,19 @@ def _arc_block(y, s0, max_chunk, mem, off, cap, taps, toff, tlen, tlag, pa, pb, 
             _qrrls_rows(upper, forgetting, phi[first:n], error[first:n], scale, dw)
             for k in range(ntaps):
                 weights[k] += dw[k]
+            penalty_state[1] += n - first
+            if penalty.shape[0] and penalty_state[1] >= PENALTY_ROWS:
+                j = penalty_state[0]
+                penalty_state[0] = (j + 1) % penalty.shape[0]
+                row = penalty[j:j + 1] * np.sqrt(penalty.shape[0] * penalty_state[1] * penalty_weight * powers[1])
+                target = np.zeros(1)
+                for k in range(ntaps):
+                    target[0] -= row[0, k] * weights[k]
+                dw[:] = 0.0
+                _qrrls_rows(upper, forgetting, row, target, scale, dw)
+                for k in range(ntaps):
+                    weights[k] += dw[k]
+                penalty_state[1] = 0
         else:  # normalised LMS, its block form: the rows' changes summed
             for r in range(first, n):
                 norm = eps
@@ -288,5 +313,4 @@ def _arc_block(y, s0, max_chunk, mem, off, cap, taps, toff, tlen, tlag, pa, pb, 
                 g = step_size * error[r] / norm
                 for k in range(ntaps):
                     weights[k] += g * phi[r, k]
-        counts[0] += n - first
-        counts[1] += n
+        counts[0] += n
