@@ -45,6 +45,7 @@ from .repetitive_filters import InternalModel, PlantFilter, RepetitiveFilter
 ADAPT = ("none", "lms", "qrrls")
 ROTATION_Q0 = (0.1, 0.8, 0.1)  # q0 of eq. (33) for the rotation period (default q)
 _NO_UPPER = np.zeros((1, 1))
+APPLY_SAMPLES = 40  # updated samples between applications of theta (the bound's FFT, the guard's bookkeeping)
 #: (scale of the auto learning gains, Hann half-span of the rotation period's q or None: ROTATION_Q0),
 #: tried in turn until the design's margins meet the floor (ours; untuned-a's commissioned model passes
 #: at (0.25, 8): 29.65 deg worst corner, against 28.54 deg with the auto design)
@@ -233,6 +234,9 @@ class ArcCompensator(Compensator):
         self._dw, self._psi = (Ring(taps + c), Ring(taps + c)) if reference else (None, None)
         self._signals = None if reference else ArcSignals(self.design, plant, taps, c, self.limit, self._quantiser)
         self._powers = np.zeros(3)  # the compiled block's running means: w_hat, psi, error
+        self._unapplied = 0  # updated samples since theta was last applied
+        self._adaptation_key: tuple | None = None
+        self._adaptation_view: Adaptation | None = None
         self.saturations = 0
         self.clipped = 0
         self._next: int | None = None
@@ -369,7 +373,8 @@ class ArcCompensator(Compensator):
     # ------------------------------------------------------------------ loop
     def process(self, first_sample: int, pes: np.ndarray) -> Injection:
         """The block's injection, chunk after chunk (each computable at once); the adaptive filter updates per
-        chunk, and ``theta``, the ``Q`` applied, once per block: bounded, then applied or admitted."""
+        chunk, and ``theta``, the ``Q`` applied, at a block's end once ``APPLY_SAMPLES`` updated samples have
+        passed: bounded, then applied or admitted (so its cost does not grow as the link's batches shrink)."""
         pes = np.asarray(pes, dtype=float)
         if not np.all(np.isfinite(pes)):
             raise ParameterError("pes", pes[~np.isfinite(pes)][:3].tolist(), "finite values [track]")
@@ -383,25 +388,35 @@ class ArcCompensator(Compensator):
                 samples += n
         else:
             out, samples = self._block_compiled(pes)
-        if samples:
-            self._adapted(samples)
+        self._unapplied += samples
+        if self._unapplied >= APPLY_SAMPLES:
+            self._adapted(self._unapplied)
+            self._unapplied = 0
         self._next = first_sample + pes.size
         return Injection(self.channel, first_sample + self.lookahead, out)
 
     def _adaptation(self) -> Adaptation | None:
-        """The adaptive filter as the compiled block sees it."""
+        """The adaptive filter as the compiled block sees it (made again only when it changes)."""
         f = self.filter
         if f is None:
             return None
+        key = (self.frozen, id(f.weights), id(getattr(f, "upper", None)))
+        if key != self._adaptation_key:
+            self._adaptation_key, self._adaptation_view = key, self._make_adaptation()
+        return self._adaptation_view
+
+    def _make_adaptation(self) -> Adaptation:
+        f = self.filter
         if self.frozen:
             return Adaptation(FROZEN, f.weights, _NO_UPPER)
         rows = self.rows_per_update or 0
+        bound = {"q_bound": self.q_bound, "t_o": self._t_o, "t_q": self._t_q, "t_bound": self.t_bound,
+                 "nfft": self._fft}
         if isinstance(f, InverseQrRls):
-            if self._penalty is None:
-                return Adaptation(QRRLS, f.weights, f.upper, f.forgetting, self._rls_scale, rows)
-            return Adaptation(QRRLS, f.weights, f.upper, f.forgetting, self._rls_scale, rows, penalty=self._penalty,
-                              penalty_weight=self.margin_weight, penalty_state=self._penalty_state)
-        return Adaptation(NLMS, f.weights, _NO_UPPER, rows=rows, step_size=f.step_size, eps=f.eps)
+            penalty = {} if self._penalty is None else {"penalty": self._penalty, "penalty_weight": self.margin_weight,
+                                                         "penalty_state": self._penalty_state}
+            return Adaptation(QRRLS, f.weights, f.upper, f.forgetting, self._rls_scale, rows, **penalty, **bound)
+        return Adaptation(NLMS, f.weights, _NO_UPPER, rows=rows, step_size=f.step_size, eps=f.eps, **bound)
 
     def _block_compiled(self, pes: np.ndarray) -> tuple[np.ndarray, int]:
         powers = self._powers
@@ -449,18 +464,19 @@ class ArcCompensator(Compensator):
                 self._penalise(phi[rows].shape[0])
         else:
             self.filter.update(phi[rows], error[rows])
+        self.filter.weights[:] = self._bounded(self.filter.weights)
         return v, n
 
     def _adapted(self, samples: int) -> None:
-        """After an update: bound the filter's estimate and apply it, or (guarded) admit it over revolutions.
+        """After ``samples`` updated samples: apply the filter's estimate (bounded after each chunk's update), or
+        (guarded) admit it over revolutions.
 
         Guarded, one unit of an admission (:meth:`~.margins.MarginGuard.step`, about 1 ms) runs per
         revolution: one starts every ``margin_check_revolutions`` (or when the last one ends).
         """
         if self.guard is None:
-            self._set_theta(self.filter.weights.copy())
+            self.theta = self.filter.weights.copy()  # bounded after each chunk's update
             return
-        self.filter.weights[:] = self._bounded(self.filter.weights)
         self._revolution_samples += samples
         if self._revolution_samples < self.info.sectors:
             return

@@ -56,18 +56,22 @@ class ArcSignals:
         self.sums = np.zeros(4)  # a chunk's sum w_hat^2, psi^2, error^2; samples clipped
         self.phi, self.error = np.empty((c, taps)), np.empty(c)  # a chunk's regressor rows and errors
         self.counts = np.zeros(2, dtype=np.int64)  # a block's samples updated, samples clipped
+        q = quantiser
+        self._shaped = q is not None and q.c.size > 0
+        self._layout = (self.mem, self.off, self.cap, self.taps, self.toff, self.tlen, self.tlag, *self.plant,
+                        self.x_plant, *self.g_plus_inv, self.x_gpi, self.stages, self.delay, self.ntaps, self.limit,
+                        q is not None, self._shaped, q.c if self._shaped else _EMPTY,
+                        q.past if self._shaped else _EMPTY, q.lsb if q is not None else 1.0,
+                        q.top if q is not None else 0.0, self.phi, self.error, self.sums, self.counts)
         self._compile()
 
     def _compile(self) -> None:
         """Compile (or load from numba's cache) now, on copies of the state: not on the first PES block, where
         a compilation of seconds would trip a real-time drive's watchdog."""
-        one, w, scratch = np.zeros(1), np.zeros(self.ntaps), np.zeros(0)
-        _arc_block(one, 0, 1, self.mem.copy(), self.off, self.cap, self.taps, self.toff, self.tlen, self.tlag,
-                   *self.plant, self.x_plant.copy(), *self.g_plus_inv, self.x_gpi.copy(), self.stages, self.delay,
-                   self.ntaps, w, self.limit, False, False, scratch, scratch, 1.0, 0.0, scratch, np.zeros(1),
-                   self.phi.copy(), self.error.copy(), np.zeros(4), QRRLS, w.copy(), np.eye(self.ntaps), 1.0, 1.0,
-                   0, 0.0, 1.0, np.zeros((1, self.ntaps)), 0.0, np.zeros(2, dtype=np.int64), np.zeros(3),
-                   np.zeros(2, dtype=np.int64))
+        one, w = np.zeros(1), np.zeros(self.ntaps)
+        layout = tuple(x.copy() if isinstance(x, np.ndarray) else x for x in self._layout)
+        adapt = Adaptation(QRRLS, w.copy(), np.eye(self.ntaps), penalty=np.zeros((1, self.ntaps)))
+        _arc_block(one, 0, 1, w, _EMPTY, np.zeros(1), np.zeros(3), *layout, *adapt.args)
 
     def reset(self) -> None:
         self.mem[:] = 0.0
@@ -84,24 +88,18 @@ class ArcSignals:
         Returns ``(v, samples of the chunks updated, samples clipped)``.
         """
         n = y.size
-        q = self.quantiser
-        shaped = q is not None and q.c.size > 0
-        dither = q.rng.random(n) - 0.5 if shaped else np.zeros(0)
         v = np.empty(n)
-        a = _NO_ADAPTATION if adapt is None else adapt
-        _arc_block(np.ascontiguousarray(y, dtype=float), self.count, max_chunk, self.mem, self.off, self.cap,
-                   self.taps, self.toff, self.tlen, self.tlag, *self.plant, self.x_plant, *self.g_plus_inv,
-                   self.x_gpi, self.stages, self.delay, self.ntaps, np.ascontiguousarray(theta, dtype=float),
-                   self.limit, q is not None, shaped, q.c if shaped else np.zeros(0),
-                   q.past if shaped else np.zeros(0), q.lsb if q is not None else 1.0,
-                   q.top if q is not None else 0.0, dither, v, self.phi, self.error, self.sums,
-                   a.mode, a.weights, a.upper, a.forgetting, a.scale, a.rows, a.step_size, a.eps, a.penalty,
-                   a.penalty_weight, a.penalty_state, powers, self.counts)
+        dither = self.quantiser.rng.random(n) - 0.5 if self._shaped else _EMPTY
+        _arc_block(np.ascontiguousarray(y, dtype=float), self.count, max_chunk,
+                   np.ascontiguousarray(theta, dtype=float), dither, v, powers, *self._layout,
+                   *(_NO_ADAPTATION if adapt is None else adapt).args)
         self.count += n
         return v, int(self.counts[0]), int(self.counts[1])
 
 
 _NO_PENALTY = np.zeros((0, 1))
+_EMPTY = np.zeros(0)
+_NO_SPECTRUM = np.zeros(0, dtype=complex)
 
 
 @dataclass(frozen=True)
@@ -109,8 +107,10 @@ class Adaptation:
     """What :meth:`ArcSignals.block` needs to update ``Q``'s adaptive filter: ``mode`` 0 frozen, 1 normalised
     LMS (``step_size``, ``eps``), 2 inverse QR-RLS (``upper``, ``forgetting``, ``scale``, and the margin
     penalty's pseudo-rows ``penalty`` with ``penalty_weight``, ``penalty_state`` = [next row, data rows
-    since the last]); ``rows`` the last rows of each chunk it sees (0: all); ``weights``, ``upper`` and
-    ``penalty_state`` are the compensator's own, updated in place."""
+    since the last]); ``rows`` the last rows of each chunk it sees (0: all); after each update the weights
+    are bounded (the coefficient ball ``q_bound``, then the bound (31): ``|t_o + t_q Theta| <= t_bound`` on
+    the ``nfft`` grid, :meth:`~.arc.ArcCompensator._bounded`). ``weights``, ``upper`` and ``penalty_state``
+    are the compensator's own, updated in place."""
 
     mode: int
     weights: np.ndarray
@@ -123,6 +123,18 @@ class Adaptation:
     penalty: np.ndarray = field(default_factory=lambda: _NO_PENALTY)
     penalty_weight: float = 0.0
     penalty_state: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=np.int64))
+    q_bound: float = np.inf
+    t_o: np.ndarray = field(default_factory=lambda: _NO_SPECTRUM)
+    t_q: np.ndarray = field(default_factory=lambda: _NO_SPECTRUM)
+    t_bound: float = np.inf
+    nfft: int = 0
+
+    @property
+    def args(self) -> tuple:
+        """The kernel's arguments, in its order."""
+        return (self.mode, self.weights, self.upper, self.forgetting, self.scale, self.rows, self.step_size,
+                self.eps, self.penalty, self.penalty_weight, self.penalty_state, self.q_bound, self.t_o, self.t_q,
+                self.t_bound, self.nfft)
 
 
 FROZEN, NLMS, QRRLS = 0, 1, 2
@@ -263,10 +275,10 @@ def _arc_chunk(y, s0, mem, off, cap, taps, toff, tlen, tlag, pa, pb, pc, pd, xp,
 
 
 @numba.njit(cache=True)
-def _arc_block(y, s0, max_chunk, mem, off, cap, taps, toff, tlen, tlag, pa, pb, pc, pd, xp, ga, gb, gc, gd, xg,
-               stages, delay, ntaps, theta, limit, quantise, shaped, qc, qpast, lsb, top, dither, v, phi, error,
-               sums, mode, weights, upper, forgetting, scale, rows, step_size, eps, penalty, penalty_weight,
-               penalty_state, powers, counts):
+def _arc_block(y, s0, max_chunk, theta, dither, v, powers, mem, off, cap, taps, toff, tlen, tlag, pa, pb, pc, pd,
+               xp, ga, gb, gc, gd, xg, stages, delay, ntaps, limit, quantise, shaped, qc, qpast, lsb, top, phi,
+               error, sums, counts, mode, weights, upper, forgetting, scale, rows, step_size, eps, penalty,
+               penalty_weight, penalty_state, q_bound, t_o, t_q, t_bound, nfft):
     """The chunks of a block: each one's signal path (:func:`_arc_chunk`), running means and update (with the
     margin penalty's pseudo-row once ``PENALTY_ROWS`` data rows have passed, sized for them)."""
     adapt = mode >= 0
@@ -313,4 +325,40 @@ def _arc_block(y, s0, max_chunk, mem, off, cap, taps, toff, tlen, tlag, pa, pb, 
                 g = step_size * error[r] / norm
                 for k in range(ntaps):
                     weights[k] += g * phi[r, k]
+        _bound(weights, q_bound, t_o, t_q, t_bound, nfft)
         counts[0] += n
+
+
+@numba.njit(cache=True)
+def _bound(w, q_bound, t_o, t_q, t_bound, nfft):
+    """``ArcCompensator._bounded`` in place: into the coefficient ball, then scaled to the bound (31)."""
+    if nfft == 0:
+        return
+    norm = np.sqrt(np.sum(w * w))
+    if norm > q_bound:
+        w *= q_bound / norm
+    with numba.objmode(spectrum="complex128[:]"):  # pocketfft, as the reference's
+        spectrum = np.fft.rfft(w, nfft)
+    over = False  # |t_o + t_q Theta|^2 > t_bound^2 anywhere (real arithmetic: no complex abs or product)
+    limit = t_bound * t_bound
+    for i in range(t_o.size):
+        br = t_q[i].real * spectrum[i].real - t_q[i].imag * spectrum[i].imag
+        bi = t_q[i].real * spectrum[i].imag + t_q[i].imag * spectrum[i].real
+        re, im = t_o[i].real + br, t_o[i].imag + bi
+        if re * re + im * im > limit:
+            over = True
+            break
+    if not over:
+        return
+    scale = 1.0
+    for i in range(t_o.size):
+        br = t_q[i].real * spectrum[i].real - t_q[i].imag * spectrum[i].imag
+        bi = t_q[i].real * spectrum[i].imag + t_q[i].imag * spectrum[i].real
+        ar, ai = t_o[i].real, t_o[i].imag
+        c2 = br * br + bi * bi
+        if c2 > 0:
+            c1 = 2 * (ar * br + ai * bi)
+            c0 = ar * ar + ai * ai - limit
+            scale = min(scale, (-c1 + np.sqrt(c1 * c1 - 4 * c2 * c0)) / (2 * c2))
+    if scale < 1.0:
+        w *= scale * (1 - 1e-9)

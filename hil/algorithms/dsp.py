@@ -180,10 +180,11 @@ class ShapedQuantiser:
         self.lsb, self.seed = float(lsb), int(seed)
         self.top = np.floor(limit / lsb) * lsb
         self.c = np.ascontiguousarray(np.asarray(shaping, dtype=float)[1:])
+        self.past = np.zeros(len(self.c))  # e_{k-1}, ..., e_{k-n} (reset in place: a compiled caller keeps it)
         self.reset()
 
     def reset(self) -> None:
-        self.past = np.zeros(len(self.c))  # e_{k-1}, ..., e_{k-n}
+        self.past[:] = 0.0
         self.rng = np.random.default_rng(self.seed)
 
     def step(self, v: np.ndarray) -> np.ndarray:
