@@ -45,7 +45,6 @@ from .repetitive_filters import InternalModel, PlantFilter, RepetitiveFilter
 ADAPT = ("none", "lms", "qrrls")
 ROTATION_Q0 = (0.1, 0.8, 0.1)  # q0 of eq. (33) for the rotation period (default q)
 _NO_UPPER = np.zeros((1, 1))
-APPLY_SAMPLES = 40  # updated samples between applications of theta (the bound's FFT, the guard's bookkeeping)
 #: (scale of the auto learning gains, Hann half-span of the rotation period's q or None: ROTATION_Q0),
 #: tried in turn until the design's margins meet the floor (ours; untuned-a's commissioned model passes
 #: at (0.25, 8): 29.65 deg worst corner, against 28.54 deg with the auto design)
@@ -234,7 +233,6 @@ class ArcCompensator(Compensator):
         self._dw, self._psi = (Ring(taps + c), Ring(taps + c)) if reference else (None, None)
         self._signals = None if reference else ArcSignals(self.design, plant, taps, c, self.limit, self._quantiser)
         self._powers = np.zeros(3)  # the compiled block's running means: w_hat, psi, error
-        self._unapplied = 0  # updated samples since theta was last applied
         self._adaptation_key: tuple | None = None
         self._adaptation_view: Adaptation | None = None
         self.saturations = 0
@@ -372,9 +370,9 @@ class ArcCompensator(Compensator):
 
     # ------------------------------------------------------------------ loop
     def process(self, first_sample: int, pes: np.ndarray) -> Injection:
-        """The block's injection, chunk after chunk (each computable at once); the adaptive filter updates per
-        chunk, and ``theta``, the ``Q`` applied, at a block's end once ``APPLY_SAMPLES`` updated samples have
-        passed: bounded, then applied or admitted (so its cost does not grow as the link's batches shrink)."""
+        """The block's injection, chunk after chunk (each computable at once); the adaptive filter updates (and
+        is bounded) per chunk, and ``theta``, the ``Q`` applied, is taken from it at the block's end: directly,
+        or admitted by the margin guard."""
         pes = np.asarray(pes, dtype=float)
         if not np.all(np.isfinite(pes)):
             raise ParameterError("pes", pes[~np.isfinite(pes)][:3].tolist(), "finite values [track]")
@@ -388,10 +386,8 @@ class ArcCompensator(Compensator):
                 samples += n
         else:
             out, samples = self._block_compiled(pes)
-        self._unapplied += samples
-        if self._unapplied >= APPLY_SAMPLES:
-            self._adapted(self._unapplied)
-            self._unapplied = 0
+        if samples:
+            self._adapted(samples)
         self._next = first_sample + pes.size
         return Injection(self.channel, first_sample + self.lookahead, out)
 
