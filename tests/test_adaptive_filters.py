@@ -106,3 +106,21 @@ def test_compiled_inverse_qr_rls_equals_the_numpy_reference():
     np.testing.assert_allclose(fast.weights, ref.weights, rtol=1e-9, atol=1e-12)
     with pytest.raises(ParameterError, match="core"):
         InverseQrRls(n, core="fortran")
+
+
+@pytest.mark.parametrize("core", ["numpy", "compiled"])
+def test_inverse_qr_rls_state_is_a_copy_and_must_be_lower_triangular(core):
+    """A restored P^(1/2) is the filter's own (updating the source leaves it alone), and only a lower-triangular
+    factor of the filter's size is taken: the compiled rows skip the entries above the diagonal."""
+    source, target = InverseQrRls(4, core=core), InverseQrRls(4, core=core)
+    target.set_state(source.state())
+    target.sqrt_p = source.sqrt_p
+    source.update(np.ones(4), 1.0)
+    np.testing.assert_array_equal(target.sqrt_p, 10.0 * np.eye(4))  # delta = 100: P^(1/2) = 10 I, untouched
+    assert not np.array_equal(source.sqrt_p, target.sqrt_p)
+    with pytest.raises(ParameterError, match="above the diagonal"):
+        target.sqrt_p = np.ones((4, 4))
+    with pytest.raises(ParameterError, match="above the diagonal"):  # a diverged state is refused, not loaded
+        target.set_state({"weights": [0.0] * 4, "sqrt_p": np.full((4, 4), np.nan).tolist()})
+    with pytest.raises(ParameterError, match="shape"):
+        target.sqrt_p = np.eye(3)

@@ -178,13 +178,15 @@ class InverseQrRls(_SequentialRls):
     @sqrt_p.setter
     def sqrt_p(self, value: np.ndarray) -> None:
         value = np.asarray(value, dtype=float)
-        if value.shape != (self.weights.size,) * 2 or np.any(np.triu(value, 1)):
-            raise ParameterError("sqrt_p", f"shape {value.shape}", f"lower triangular {self.weights.size} x "
-                                 f"{self.weights.size}")
+        n = self.weights.size
+        if value.shape != (n, n):
+            raise ParameterError("sqrt_p", f"shape {value.shape}", f"lower triangular {n} x {n}")
+        if np.any(np.triu(value, 1)):  # NaN counts: a diverged state is refused, not loaded
+            raise ParameterError("sqrt_p", "non-zero entries above the diagonal", f"lower triangular {n} x {n}")
         if self.core == "numpy":
             self._lower = value.copy()
         else:
-            self.upper = np.ascontiguousarray(value.T)
+            self.upper = np.array(value.T, order="C")  # a copy: never another filter's memory
 
     def update(self, regressor, error, step_size=None):
         if self.core == "numpy":

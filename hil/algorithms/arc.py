@@ -392,7 +392,9 @@ class ArcCompensator(Compensator):
         return Injection(self.channel, first_sample + self.lookahead, out)
 
     def _adaptation(self) -> Adaptation | None:
-        """The adaptive filter as the compiled block sees it (made again only when it changes)."""
+        """The adaptive filter as the compiled block sees it, made again when it changes (frozen, or its arrays
+        replaced by a restore); the bounds, ``rows_per_update``, the step scale and the penalty weight it carries
+        are fixed at construction."""
         f = self.filter
         if f is None:
             return None

@@ -4,8 +4,9 @@ The same computation as :class:`~.arc.ArcCompensator`'s reference path (:mod:`.r
 buffers and block state spaces, a dozen numpy calls per chunk), phase by phase in the same order, with
 every ring in one flat buffer indexed by absolute sample (all of them advance by the chunk together) and
 each state space run sample by sample: equal to rounding. Each chunk's rows update the adaptive filter's
-weights here (inverse QR-RLS or NLMS); what changes ``theta`` once per block (the bounds, the margin
-penalty, the margin guard) stays in :class:`~.arc.ArcCompensator`. See ``docs/arc.md`` ("Cost").
+weights here (inverse QR-RLS with the margin penalty's pseudo-rows, or NLMS), and the estimate is bounded
+after each update; taking ``theta`` from it once per block (directly or through the margin guard) stays in
+:class:`~.arc.ArcCompensator`. See ``docs/arc.md`` ("Cost").
 """
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ class ArcSignals:
         one, w = np.zeros(1), np.zeros(self.ntaps)
         layout = tuple(x.copy() if isinstance(x, np.ndarray) else x for x in self._layout)
         adapt = Adaptation(QRRLS, w.copy(), np.eye(self.ntaps), penalty=np.zeros((1, self.ntaps)))
-        _arc_block(one, 0, 1, w, _EMPTY, np.zeros(1), np.zeros(3), *layout, *adapt.args)
+        _arc_block(one, 0, 1, w, np.zeros(1), np.zeros(1), np.zeros(3), *layout, *adapt.args)  # dither: one
 
     def reset(self) -> None:
         self.mem[:] = 0.0
