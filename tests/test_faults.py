@@ -120,7 +120,8 @@ def test_injection_faults_on_a_realtime_drive_are_reported_and_stay_safe(realtim
     assert row["unsafe"] == 0 and row["state"] == "learning"
     # no link fault comes from the injection faults; a host that stalls the real-time drive past the 0.5 s
     # watchdog of these runs can add some (4 in one suite run beside a CPU-bound job, 2026-12-17): each must
-    # have been a timing fault, recovered from
+    # have been a timing fault, recovered from (the row waits, at most RECOVERY_S, for a late one to be; one
+    # tripped in the last 0.5 s of a loaded CI run, session 6, and the row caught the service still in 'fault')
     assert row["link_faults_unrecovered"] == 0, row["link_fault_alarms"]
     assert all("no PES" in a or "no longer engaged" in a or "DRIVE_STATUS" in a for a in row["link_fault_alarms"]), \
         row["link_fault_alarms"]

@@ -78,6 +78,9 @@ def link_row(url: str, kind: str, rate: float = 0.02, revolutions: int = 300, se
                 span=span, misplaced=misplaced, rejected=dict(link.counters.rejected), wall_s=round(wall, 2))
 
 
+RECOVERY_S = 10.0  # the longest upstream_row waits, after its faults end, for a timing fault to be recovered from
+
+
 def upstream_row(url: str, kinds: tuple[str, ...], rate: float = 0.01, seconds: float = 3.0, seed: int = 2) -> dict:
     """Injection-frame faults on a real-time drive while the ILC learns: what the drive reports, and safety."""
     with FaultProxy(_address(url), seed=seed) as px:
@@ -93,6 +96,10 @@ def upstream_row(url: str, kinds: tuple[str, ...], rate: float = 0.01, seconds: 
             svc.run(seconds=seconds)
             px.set_faults(up=LinkFaults())
             svc.run(seconds=0.5)
+            # a host stall can trip the real-time drive's watchdog late in the run: wait (bounded) until any
+            # such timing fault is recovered from, so the row reports where the service ends, not a moment of it
+            svc.run(seconds=RECOVERY_S, until=lambda s: s.state == "learning"
+                    and all(f["recovered"] is not None for f in s.faults))
             after = _drive_counters(svc)
             injected = sum(px.counters[UP][k] for k in kinds)
             lost = after.get("drive_lost", 0) - before.get("drive_lost", 0)
