@@ -166,7 +166,6 @@ class InverseQrRls(_SequentialRls):
             raise ParameterError("core", core, " | ".join(CORES))
         self.core = core
         self.sqrt_p = np.eye(self.weights.size) * np.sqrt(self.delta)
-        self._dw = np.zeros(n)
         if core == "compiled":  # compile (or load from numba's cache) now, not on the first PES block
             _qrrls_rows(self.upper.copy(), self.forgetting, np.zeros((1, n)), np.zeros(1), 1.0, np.zeros(n))
 
@@ -195,11 +194,10 @@ class InverseQrRls(_SequentialRls):
         e = np.ascontiguousarray(np.atleast_1d(np.asarray(error, dtype=float)))
         if x.shape[0] != e.shape[0]:
             raise ParameterError("error", f"{e.shape[0]} values", f"one per regressor row ({x.shape[0]})")
-        dw = self._dw
-        dw[:] = 0.0
+        dw = np.zeros_like(self.weights)
         _qrrls_rows(self.upper, self.forgetting, x, e, 1.0 if step_size is None else float(step_size), dw)
         self.weights += dw
-        return dw.copy()
+        return dw
 
     @property
     def p(self) -> np.ndarray:

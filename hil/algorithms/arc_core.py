@@ -11,6 +11,7 @@ after each update; taking ``theta`` from it once per block (directly or through 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -130,9 +131,9 @@ class Adaptation:
     t_bound: float = np.inf
     nfft: int = 0
 
-    @property
+    @functools.cached_property
     def args(self) -> tuple:
-        """The kernel's arguments, in its order."""
+        """The kernel's arguments, in its order (made once: the compensator keeps this object per state)."""
         return (self.mode, self.weights, self.upper, self.forgetting, self.scale, self.rows, self.step_size,
                 self.eps, self.penalty, self.penalty_weight, self.penalty_state, self.q_bound, self.t_o, self.t_q,
                 self.t_bound, self.nfft)
@@ -331,6 +332,12 @@ def _arc_block(y, s0, max_chunk, theta, dither, v, powers, mem, off, cap, taps, 
 
 
 @numba.njit(cache=True)
+def _product(a, b):
+    """``a b`` as (real, imaginary), without the C99 special cases of numba's complex product."""
+    return a.real * b.real - a.imag * b.imag, a.real * b.imag + a.imag * b.real
+
+
+@numba.njit(cache=True)
 def _bound(w, q_bound, t_o, t_q, t_bound, nfft):
     """``ArcCompensator._bounded`` in place: into the coefficient ball, then scaled to the bound (31)."""
     if nfft == 0:
@@ -343,8 +350,7 @@ def _bound(w, q_bound, t_o, t_q, t_bound, nfft):
     over = False  # |t_o + t_q Theta|^2 > t_bound^2 anywhere (real arithmetic: no complex abs or product)
     limit = t_bound * t_bound
     for i in range(t_o.size):
-        br = t_q[i].real * spectrum[i].real - t_q[i].imag * spectrum[i].imag
-        bi = t_q[i].real * spectrum[i].imag + t_q[i].imag * spectrum[i].real
+        br, bi = _product(t_q[i], spectrum[i])
         re, im = t_o[i].real + br, t_o[i].imag + bi
         if re * re + im * im > limit:
             over = True
@@ -353,8 +359,7 @@ def _bound(w, q_bound, t_o, t_q, t_bound, nfft):
         return
     scale = 1.0
     for i in range(t_o.size):
-        br = t_q[i].real * spectrum[i].real - t_q[i].imag * spectrum[i].imag
-        bi = t_q[i].real * spectrum[i].imag + t_q[i].imag * spectrum[i].real
+        br, bi = _product(t_q[i], spectrum[i])
         ar, ai = t_o[i].real, t_o[i].imag
         c2 = br * br + bi * bi
         if c2 > 0:
