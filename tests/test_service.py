@@ -31,6 +31,14 @@ def _until_rev(svc, rev):
     svc.run(seconds=60, until=lambda s: s.status.revolution >= rev)
 
 
+def _last_window(svc, since=0, revolutions=4):
+    """The last statistics row after revolution ``since`` whose window holds ``revolutions`` or more of one
+    table: a row just after the ILC changes its table has a one-revolution window, whose RRO is NaN
+    (``stats.pes_stats``)."""
+    return next(row for row in reversed(svc.history)
+                if row["revolution"] > since and row["window_revolutions"] >= revolutions)
+
+
 @pytest.fixture()
 def drive():
     with drive_process("graham2006", seed=2) as (_, url):
@@ -105,7 +113,7 @@ def test_restart_restores_the_learned_table(service, tmp_path):
     _until_rev(svc, 5)
     svc.request("start", {"method": "ilc"})
     _until_rev(svc, 300)
-    learned = svc.history[-1]["rro_3sigma_pct"]
+    learned = _last_window(svc)["rro_3sigma_pct"]
     baseline = svc.history[4]["window_pes_3sigma_pct"]
     svc.request("stop")
     _until_rev(svc, 310)
@@ -117,7 +125,7 @@ def test_restart_restores_the_learned_table(service, tmp_path):
     assert svc2.request("start", {"method": "ilc"})["restored"] is True
     _until_rev(svc2, start + 20)
     assert svc2.state == "learning"  # no identification again
-    after = svc2.history[-1]  # window of the 16 revolutions after the ramp-in
+    after = _last_window(svc2, since=start)  # a window of the revolutions after the ramp-in
     svc2.close()
     assert after["rro_3sigma_pct"] < max(2 * learned, 0.2 * baseline)
 

@@ -28,7 +28,7 @@ from .adaptive_filters import AdaptiveFilter, Lms, Nlms, Rls
 from .base import Compensator, Injection
 from .divergence import GrowthGuard, PhaseGuard
 from .dsp import SHAPING_START, BlockStateSpace, noise_shaped_quantise
-from .mfxlms_core import MAX_BLOCK, emit, run_span, sub_block_length, variable_step_size
+from .mfxlms_core import MAX_BLOCK, emit, phi_block, run_span, sub_block_length, variable_step_size
 from .secondary_path import SecondaryPathIdentifier
 
 if TYPE_CHECKING:
@@ -79,6 +79,28 @@ def regressor_table(harmonics: np.ndarray, sectors: int) -> np.ndarray:
     table = np.hstack([np.sin(arg), np.cos(arg)])
     table[:, :k.size][:, 2 * k == sectors] = 0.0  # sin at Nyquist vanishes
     return table
+
+
+def base_tables(sectors: int) -> tuple[np.ndarray, np.ndarray]:
+    """``sin, cos(2 pi m / N)``, m = 0 .. N-1, as :func:`regressor_table` computes them (sin(pi) = 0)."""
+    arg = 2 * np.pi * np.arange(sectors) / sectors
+    sin = np.sin(arg)
+    if sectors % 2 == 0:
+        sin[sectors // 2] = 0.0
+    return sin, np.cos(arg)
+
+
+def harmonic_coefficients(harmonics: np.ndarray, sectors: int, response: np.ndarray, alpha: np.ndarray,
+                          lookahead: int) -> np.ndarray:
+    """The compiled core's per-harmonic maps (``mfxlms_core.COEF_ROWS``): ``T`` of psi (8)-(9), the
+    scale of phi and the rotation by ``w_i L``; the sine at Nyquist is zero (``z``) as in the tables."""
+    k = np.asarray(harmonics)
+    z = (2 * k != sectors).astype(float)
+    a = alpha[:k.size]
+    sin, cos = base_tables(sectors)
+    idx = (k * lookahead) % sectors
+    return np.array([z * a * response.real, z * a * response.imag, a * response.real, z * a, a, cos[idx],
+                     sin[idx]])
 
 
 def filtered_regressor_table(harmonics: np.ndarray, sectors: int, response: np.ndarray,
@@ -285,7 +307,7 @@ class MfxLmsCompensator(Compensator):
         self.alpha = np.tile(1.0 / np.abs(r_bar), 2)  # Remark 2
         self._basis = regressor_table(self.harmonics, big_n)
         self._phi = self._basis * self.alpha
-        self._phi_t = np.ascontiguousarray(self._phi.T)  # the compiled core's layout
+        self._bases = (self.harmonics.astype(np.int64), *base_tables(big_n))  # the compiled core's phi
         self._dft_weight = np.where(2 * self.harmonics == big_n, 1.0, 2.0) / big_n
         self._mask = np.zeros(2 * h)  # per column: active x step weight (_update_active)
         self._set_model(r_bar)
@@ -361,7 +383,7 @@ class MfxLmsCompensator(Compensator):
     def _set_model(self, r_bar: np.ndarray) -> None:
         self.r_bar = r_bar
         self._psi = filtered_regressor_table(self.harmonics, self.info.sectors, r_bar, self._basis) * self.alpha
-        self._psi_t = np.ascontiguousarray(self._psi.T)
+        self._coef = harmonic_coefficients(self.harmonics, self.info.sectors, r_bar, self.alpha, self.lookahead)
         self.step_bound = step_size_bound(self._psi, self.update_block)
         self._set_regressor()
 
@@ -489,8 +511,8 @@ class MfxLmsCompensator(Compensator):
             if sizes:  # drawn in the reference's order
                 probe[i:i + sum(sizes)] = np.concatenate([self._probe(b) for b in sizes])
             state = self._core_state()
-            m = run_span(k, self._k0, pes[i:], self.lookahead, self.info.sectors, self.update_block, self._psi_t,
-                         self._psi_reg, self._norm, self._phi_t, self.filter.weights, self._theta_emitted,
+            m = run_span(k, self._k0, pes[i:], self.lookahead, self.update_block, *self._bases, self._coef,
+                         self._mask, self._norm, self.filter.weights, self._theta_emitted,
                          *self._ring, self._r_filter is not None, *f, self._v_buf, self._e_rev, self._acc_u, state,
                          self._core_params(), self.frozen, self._any_active, self.algorithm == "mfxlms",
                          self.noise_shaping, probe[i:], aux[i:], values[i:], u_dac[i:])
@@ -615,8 +637,8 @@ class MfxLmsCompensator(Compensator):
         probe = self._probe(n) if self.identifying and n else np.zeros(n)
         if self.core == "compiled":
             u, state = np.empty(n), self._core_state()
-            emit(start, n, big_n, self._phi_t, self.filter.weights, self._theta_emitted, probe, self._core_params(),
-                 self.noise_shaping, state, *self._ring, u)
+            emit(start, n, phi_block(start, n, *self._bases), self._coef, False, self.filter.weights,
+                 self._theta_emitted, probe, self._core_params(), self.noise_shaping, state, *self._ring, u)
             self._set_core_state(state)
             return Injection(self.channel, start, u)
         s = start % big_n

@@ -7,12 +7,17 @@ law, the weight update (6) and the injection (5) ``L`` samples ahead with its
 noise-shaped rounding. The revolution's end (guard, identification, staged
 activation) stays in Python, once per revolution.
 
-Layout. The products over the ``2h`` columns run as column-by-column ``axpy``
-over the samples of a sub-block (``psi_t``, ``phi_t`` are the tables
-transposed, ``2h x N``), and the update as row-by-row ``axpy`` over the
-columns (``reg``, ``N x 2h``): independent lanes the compiler vectorises
-without ``fastmath``, so the summation order is fixed and the results equal the
-reference's to rounding.
+Layout. No ``N x 2h`` table is read per sample: at 190 harmonics the three
+tables (1.2 MB each) sat in L3 and cost more than the arithmetic. A sub-block's
+regressor ``P`` (``b x 2h``: ``sin, cos(w_i n T)``) is made from two
+``N``-sample base tables (:func:`phi_block`), and every product of the update
+is one of ``P`` with a vector mapped per harmonic (:data:`COEF_ROWS`): the
+filtered regressor is ``psi(n) = T phi(n)`` ((8)-(9): ``T`` the 2x2 block of
+``alpha_i Re/Im R_bar_i``), and the regressor ``L`` samples later is ``phi(n)``
+rotated by ``w_i L``, so ``psi(n) . v = phi(n) . T^T v``,
+``sum_n psi(n) e_n = T sum_n phi(n) e_n`` and ``phi(n + L) . v = phi(n) . Rot^T v``.
+``P W`` runs through BLAS (``np.dot``, dgemm), ``P^T e`` as row-by-row ``axpy``
+(OpenBLAS threads its gemv at this size); the results equal the reference's to rounding.
 
 Emitted blocks (the reference's ``_Segment`` deque) are a ring: ``starts``,
 ``lengths`` per slot, ``thetas`` chained (slot ``j`` holds the ``theta`` a
@@ -32,6 +37,10 @@ MAX_BLOCK = 40
 V_SUM, V_COUNT, REV_ACC, ACC_N, V_H, MU, ADAPTING, CLIPPED, SHAPING = range(9)  # SHAPING: 4 values
 # indices of the parameter vector of run_span
 MU_UB, RHO, V_D, STEP_SCALE, STEP_BOUND, LSB, LIMIT = range(7)
+#: rows of the per-harmonic coefficient array (``mfxlms.harmonic_coefficients``): ``z alpha Re R``,
+#: ``z alpha Im R``, ``alpha Re R`` (the map ``T`` of psi, ``z`` 0 for the sine at Nyquist), ``z alpha``,
+#: ``alpha`` (of phi), ``cos w L`` and ``sin w L`` (the rotation by the look-ahead)
+COEF_ROWS = PS_S, PS_X, PS_C, PH_S, PH_C, COS_L, SIN_L = range(7)
 
 
 @numba.njit(cache=True)
@@ -55,27 +64,49 @@ def variable_step_size(v_h: float, adapting: bool, mu_ub: float, rho: float,
 
 
 @numba.njit(cache=True)
-def _add_matvec(table_t: np.ndarray, col: int, x: np.ndarray, y: np.ndarray, out_x: np.ndarray,
-                out_y: np.ndarray, lo: int, hi: int) -> None:
-    """``out_x[lo:hi] += A.T @ x`` and ``out_y[lo:hi] += A.T @ y`` (none if ``y`` is empty),
-    ``A = table_t[:, col + lo:col + hi]``: one pass over the table, column by column into local accumulators."""
-    n = hi - lo
-    acc_x, acc_y = np.zeros(n), np.zeros(n)
-    if y.size:
-        for j in range(x.size):
-            xj, yj = x[j], y[j]
-            row = table_t[j, col + lo:col + hi]
-            for i in range(n):
-                acc_x[i] += row[i] * xj
-                acc_y[i] += row[i] * yj
-        out_y[lo:hi] += acc_y
-    else:
-        for j in range(x.size):
-            xj = x[j]
-            row = table_t[j, col + lo:col + hi]
-            for i in range(n):
-                acc_x[i] += row[i] * xj
-    out_x[lo:hi] += acc_x
+def phi_block(start: int, n: int, harmonics: np.ndarray, sin_base: np.ndarray, cos_base: np.ndarray) -> np.ndarray:
+    """``P[t]`` = ``[sin(w_i (start + t) T) ..., cos(...) ...]`` (``n x 2h``, eq. 4 with alpha = 1).
+
+    The first row from the base tables ``sin, cos(2 pi m / N)`` at ``m = (k_i start) mod N``, the next
+    by the rotation through ``w_i`` (drift a few ulp over a block; a gather per value cost 2.3 ns).
+    """
+    big_n, h = sin_base.size, harmonics.size
+    p = np.empty((n, 2 * h))
+    rot_s, rot_c, sin, cos = np.empty(h), np.empty(h), np.empty(h), np.empty(h)
+    for i in range(h):
+        idx = (harmonics[i] * (start % big_n)) % big_n
+        sin[i], cos[i] = sin_base[idx], cos_base[idx]
+        rot_s[i], rot_c[i] = sin_base[harmonics[i] % big_n], cos_base[harmonics[i] % big_n]
+    p[0, :h], p[0, h:] = sin, cos
+    for t in range(1, n):
+        for i in range(h):
+            s, c = sin[i], cos[i]
+            sin[i], cos[i] = s * rot_c[i] + c * rot_s[i], c * rot_c[i] - s * rot_s[i]
+        p[t, :h], p[t, h:] = sin, cos
+    return p
+
+
+@numba.njit(cache=True)
+def _psi_map(coef: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
+    """``out = T^T v``: ``psi(n) . v = phi(n) . out`` (8)-(9)."""
+    h = coef.shape[1]
+    for i in range(h):
+        vs, vc = v[i], v[h + i]
+        out[i] = coef[PS_S, i] * vs - coef[PS_X, i] * vc
+        out[h + i] = coef[PS_X, i] * vs + coef[PS_C, i] * vc
+
+
+@numba.njit(cache=True)
+def _phi_map(coef: np.ndarray, v: np.ndarray, rotate: bool, out: np.ndarray) -> None:
+    """``out``: ``phi(n + d) . v = phi(n) . out`` with ``phi = alpha basis``, ``d`` = L if ``rotate`` else 0."""
+    h = coef.shape[1]
+    for i in range(h):
+        vs, vc = coef[PH_S, i] * v[i], coef[PH_C, i] * v[h + i]
+        if rotate:
+            cd, sd = coef[COS_L, i], coef[SIN_L, i]
+            out[i], out[h + i] = cd * vs - sd * vc, sd * vs + cd * vc
+        else:
+            out[i], out[h + i] = vs, vc
 
 
 @numba.njit(cache=True)
@@ -102,27 +133,24 @@ def _block_filter(obs: np.ndarray, toeplitz: np.ndarray, powers: np.ndarray, ctr
 
 
 @numba.njit(cache=True)
-def emit(start: int, n: int, sectors: int, phi_t: np.ndarray, theta: np.ndarray, theta_emitted: np.ndarray,
-         probe: np.ndarray, params: np.ndarray, shaping_on: bool, state: np.ndarray, starts: np.ndarray,
-         lengths: np.ndarray, thetas: np.ndarray, values: np.ndarray, ptr: np.ndarray, out: np.ndarray) -> None:
+def emit(start: int, n: int, p: np.ndarray, coef: np.ndarray, rotate: bool, theta: np.ndarray,
+         theta_emitted: np.ndarray, probe: np.ndarray, params: np.ndarray, shaping_on: bool, state: np.ndarray,
+         starts: np.ndarray, lengths: np.ndarray, thetas: np.ndarray, values: np.ndarray, ptr: np.ndarray,
+         out: np.ndarray) -> None:
     """The injection of samples ``[start, start + n)`` into ``out`` (the reference's ``_emit``).
 
+    ``p`` is :func:`phi_block` of ``[start - d, start - d + n)``, ``d`` = L if ``rotate`` else 0.
     ``theta`` moves linearly from ``theta_emitted`` to ``theta`` over the block (5),
     plus ``probe``, rounded by second-order error feedback (``dsp.noise_shaped_quantise``,
     its state in ``state[SHAPING:]``), clipped (counted in ``state[CLIPPED]``);
     the block is appended to the ring and ``theta_emitted`` set to ``theta``.
     """
-    base = np.zeros(n)
-    slope = np.zeros(n)
-    dtheta = theta - theta_emitted
-    i0 = 0
-    while i0 < n:  # contiguous runs of the table (a block may wrap the revolution)
-        col = (start + i0) % sectors
-        m = min(n - i0, sectors - col)
-        _add_matvec(phi_t, col - i0, theta_emitted, dtheta, base, slope, i0, i0 + m)
-        i0 += m
+    w = np.empty((theta.size, 2))
+    _phi_map(coef, theta_emitted, rotate, w[:, 0])
+    _phi_map(coef, theta - theta_emitted, rotate, w[:, 1])
+    both = np.dot(p, w)  # BLAS dgemm: single-threaded at this size (a gemv of P^T would not be)
     for i in range(n):
-        out[i] = base[i] + (i + 1) / n * slope[i] + probe[i]  # eq. (5), L samples ahead, interpolated
+        out[i] = both[i, 0] + (i + 1) / n * both[i, 1] + probe[i]  # eq. (5), L samples ahead, interpolated
     if shaping_on and n:
         lsb = params[LSB]
         s1, s2, r1, r2 = state[SHAPING], state[SHAPING + 1], state[SHAPING + 2], state[SHAPING + 3]
@@ -156,78 +184,89 @@ def emit(start: int, n: int, sectors: int, phi_t: np.ndarray, theta: np.ndarray,
 
 
 @numba.njit(cache=True)
-def run_span(k: int, k0: int, e: np.ndarray, lookahead: int, sectors: int, update_block: int,
-             psi_t: np.ndarray, reg: np.ndarray, norm: np.ndarray, phi_t: np.ndarray, theta: np.ndarray,
-             theta_emitted: np.ndarray, starts: np.ndarray, lengths: np.ndarray, thetas: np.ndarray,
-             values: np.ndarray, ptr: np.ndarray, exact: bool, obs: np.ndarray, toeplitz: np.ndarray,
-             powers: np.ndarray, ctrb: np.ndarray, x: np.ndarray, v_buf: np.ndarray, e_rev: np.ndarray,
-             acc_u: np.ndarray, state: np.ndarray, params: np.ndarray, frozen: bool, any_active: bool,
-             variable: bool, shaping_on: bool, probe: np.ndarray, aux: np.ndarray, out: np.ndarray,
-             u_dac_out: np.ndarray) -> int:
+def run_span(k: int, k0: int, e: np.ndarray, lookahead: int, update_block: int, harmonics: np.ndarray,
+             sin_base: np.ndarray, cos_base: np.ndarray, coef: np.ndarray, mask: np.ndarray, norm: np.ndarray,
+             theta: np.ndarray, theta_emitted: np.ndarray, starts: np.ndarray, lengths: np.ndarray,
+             thetas: np.ndarray, values: np.ndarray, ptr: np.ndarray, exact: bool, obs: np.ndarray,
+             toeplitz: np.ndarray, powers: np.ndarray, ctrb: np.ndarray, x: np.ndarray, v_buf: np.ndarray,
+             e_rev: np.ndarray, acc_u: np.ndarray, state: np.ndarray, params: np.ndarray, frozen: bool,
+             any_active: bool, variable: bool, shaping_on: bool, probe: np.ndarray, aux: np.ndarray,
+             out: np.ndarray, u_dac_out: np.ndarray) -> int:
     """Sub-blocks of ``e`` (PES from sample ``k``) up to its end or the next revolution end.
 
     Per sub-block, as the reference's ``_step`` then ``_emit``: ``R_bar[u_A]`` of
     the blocks applied (quasi-static ``psi^T theta_used``, or the exact filter of
     the applied values when ``exact``), the auxiliary error (10) into ``aux``,
-    ``V_h`` and the step-size law, the update (6) ``theta += mu reg^T (ebar / norm)``
+    ``V_h`` and the step-size law, the update (6) ``theta += mu (mask psi)^T (ebar / norm)``
     (``norm`` 1, or NLMS's ``eps + |reg_k|^2``) unless ``frozen``, and the
     injection of the samples ``L`` ahead into ``out``. The applied values go to
     ``u_dac_out`` (for the identifier). Returns the number of samples consumed.
     """
     n2 = theta.size
+    h = n2 // 2
+    sectors = sin_base.size
     slots = starts.size
     i = 0
     while i < e.size:
         b = sub_block_length(k, k0, e.size - i, update_block, sectors)
         s = k % sectors
+        p = phi_block(k, b, harmonics, sin_base, cos_base)
         ebar = aux[i:i + b]
         u_dac = u_dac_out[i:i + b]
         ebar[:] = e[i:i + b]
         u_dac[:] = 0.0
-        r_d = np.zeros(b)  # psi^T (theta0 - theta) per sample
-        r_s = np.zeros(b)  # psi^T (theta1 - theta0) per sample
-        ramp = np.zeros(b)
+        # columns of psi's products: per block applied here psi^T (theta0 - theta) and psi^T (theta1 - theta0),
+        # and psi^T (-theta) (last) where no block was applied or the filter is exact
+        w = np.zeros((n2, 2 * ptr[1] + 1))
+        lo_of, hi_of = np.zeros(ptr[1], dtype=np.int64), np.zeros(ptr[1], dtype=np.int64)
         covered = np.zeros(b, dtype=np.bool_)
+        used = 0
         for q in range(ptr[1]):
             j = (ptr[0] + q) % slots
             if starts[j] >= k + b:
                 break
             lo, hi = max(starts[j], k), min(starts[j] + lengths[j], k + b)
+            lo_of[q], hi_of[q] = lo, hi
+            used = q + 1
             if lo < hi:
                 theta0, step = thetas[j], thetas[(j + 1) % slots] - thetas[j]
                 ramp_sum = 0.0
                 for t in range(lo, hi):
-                    ramp[t - k] = (t - starts[j] + 1) / lengths[j]
-                    ramp_sum += ramp[t - k]
+                    ramp_sum += (t - starts[j] + 1) / lengths[j]
                     u_dac[t - k] = values[t % values.size]
                     covered[t - k] = True
                 if not exact:
-                    _add_matvec(psi_t, s, theta0 - theta, step, r_d, r_s, lo - k, hi - k)
+                    _psi_map(coef, theta0 - theta, w[:, 2 * q])
+                    _psi_map(coef, step, w[:, 2 * q + 1])
                 for c in range(n2):
                     acc_u[c] += theta0[c] * (hi - lo) + step[c] * ramp_sum
-        while ptr[1] > 0 and starts[ptr[0]] + lengths[ptr[0]] <= k + b:
-            ptr[0], ptr[1] = (ptr[0] + 1) % slots, ptr[1] - 1
+        _psi_map(coef, -theta, w[:, 2 * ptr[1]])
+        r = np.dot(p, w)
         if exact:  # ebar = e + R_bar[u_A] - psi^T theta, R_bar[u_A] the exact response to what was applied
             r_u = np.zeros(b)
             _block_filter(obs, toeplitz, powers, ctrb, x, u_dac, r_u)
-            _add_matvec(psi_t, s, -theta, theta[:0], r_d, r_s, 0, b)
             for t in range(b):
-                ebar[t] += r_u[t] + r_d[t]
+                ebar[t] += r_u[t] + r[t, 2 * ptr[1]]
         else:  # quasi-static: ebar = e + psi^T (theta_used - theta), eq. (10)
+            for q in range(used):
+                j = (ptr[0] + q) % slots
+                for t in range(lo_of[q], hi_of[q]):
+                    ramp = (t - starts[j] + 1) / lengths[j]
+                    ebar[t - k] += r[t - k, 2 * q] + ramp * r[t - k, 2 * q + 1]
             for t in range(b):
                 if not covered[t]:  # no block applied here: theta_used = 0
-                    for c in range(n2):
-                        r_d[t] -= psi_t[c, s + t] * theta[c]
-                ebar[t] += r_d[t] + ramp[t] * r_s[t]
+                    ebar[t] += r[t, 2 * ptr[1]]
+        while ptr[1] > 0 and starts[ptr[0]] + lengths[ptr[0]] <= k + b:
+            ptr[0], ptr[1] = (ptr[0] + 1) % slots, ptr[1] - 1
         e_rev[s:s + b] = e[i:i + b]
         state[ACC_N] += b
-        w = k % v_buf.size  # sub-blocks end at revolution boundaries, so within the window
+        wv = k % v_buf.size  # sub-blocks end at revolution boundaries, so within the window
         power = 0.0
         old = 0.0
         for t in range(b):
             power += ebar[t] * ebar[t]
-            old += v_buf[w + t]
-            v_buf[w + t] = ebar[t] * ebar[t]
+            old += v_buf[wv + t]
+            v_buf[wv + t] = ebar[t] * ebar[t]
         state[REV_ACC] += power
         state[V_SUM] += power - old
         state[V_COUNT] = min(state[V_COUNT] + b, float(v_buf.size))
@@ -243,15 +282,16 @@ def run_span(k: int, k0: int, e: np.ndarray, lookahead: int, sectors: int, updat
                 mu = state[MU]
                 if mu * params[STEP_SCALE] >= params[STEP_BOUND]:  # the bound moved with G_hat
                     mu = 0.5 * params[STEP_BOUND] / params[STEP_SCALE]
-                dw = np.zeros(n2)
+                sums = np.zeros(n2)  # sum_n phi(n) err_n; psi's is T of it
                 for t in range(b):
-                    err = ebar[t] / norm[s + t]
-                    row = reg[s + t]
+                    err, row = ebar[t] / norm[s + t], p[t]
                     for c in range(n2):
-                        dw[c] += row[c] * err
-                for c in range(n2):
-                    theta[c] += mu * dw[c]  # eq. (6)
-        emit(k + lookahead, b, sectors, phi_t, theta, theta_emitted, probe[i:i + b], params, shaping_on, state,
+                        sums[c] += row[c] * err
+                for c in range(h):
+                    ss, sc = sums[c], sums[h + c]
+                    theta[c] += mu * (mask[c] * (coef[PS_S, c] * ss + coef[PS_X, c] * sc))  # eq. (6)
+                    theta[h + c] += mu * (mask[h + c] * (coef[PS_C, c] * sc - coef[PS_X, c] * ss))
+        emit(k + lookahead, b, p, coef, True, theta, theta_emitted, probe[i:i + b], params, shaping_on, state,
              starts, lengths, thetas, values, ptr, out[i:i + b])
         k += b
         i += b
