@@ -463,3 +463,26 @@ def test_growth_guard_ignores_noise_floor_scatter_and_catches_growth():
     # a disturbance change (x10 in one revolution, then stationary) is a jump, not growth
     jump = np.concatenate([floor[:50], 10 * floor[50:2000]])
     assert _first_trip(GrowthGuard(), jump) is None
+
+
+@pytest.mark.parametrize("harmonics", [3, 40])
+def test_phase_guard_trips_on_a_reversed_model_and_not_on_a_right_one(harmonics):
+    """The observed change of the PES harmonics opposes the prediction -R_bar dU (true R = -R_bar): cos -> -1,
+    tripped at the third revolution, the first with both regressions (lags 0 and 1) defined. With fewer
+    harmonics than the pooling window (2 pool + 1 = 9) the window is clipped (it used to raise)."""
+    from hil.algorithms.divergence import PhaseGuard
+
+    def first_trip(sign):
+        rng = np.random.default_rng(0)
+        guard, u = PhaseGuard(harmonics, 3.0), np.zeros(harmonics, complex)
+        r_bar = np.exp(1j * rng.uniform(0, 2 * np.pi, harmonics))
+        for rev in range(30):
+            u = u + (1 + 1j) + 0.1 * (rng.standard_normal(harmonics) + 1j * rng.standard_normal(harmonics))
+            e = sign * r_bar * u + 0.01 * (rng.standard_normal(harmonics) + 1j * rng.standard_normal(harmonics))
+            if (bad := guard.update(e, u, r_bar)) is not None:
+                return rev, bad
+        return None
+
+    rev, (index, cos) = first_trip(+1.0)
+    assert rev == 3 and 0 <= index < harmonics and cos < -0.99
+    assert first_trip(-1.0) is None  # e = -R_bar u: the prediction holds

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections import deque
 
+import numba
 import numpy as np
 
 
@@ -48,6 +49,49 @@ class GrowthGuard:
         return None
 
 
+@numba.njit(cache=True)
+def _window_sum(x: np.ndarray, half: int) -> np.ndarray:
+    """Sum of ``x`` over the window ``i - half .. i + half`` of each ``i``, clipped at the ends."""
+    cum = np.zeros(x.size + 1)
+    for i in range(x.size):
+        cum[i + 1] = cum[i] + x[i]
+    out = np.empty(x.size)
+    for i in range(x.size):
+        out[i] = cum[min(x.size, i + half + 1)] - cum[max(0, i - half)]
+    return out
+
+
+@numba.njit(cache=True)
+def _pooled_t(stats: np.ndarray, lam: float, pred: np.ndarray, obs: np.ndarray, half: int) -> np.ndarray:
+    """Update the forgetting sums ``stats`` = ``[s, p, q, n]`` (rows; ``n`` in ``stats[3, 0]``) of the
+    regression of ``obs`` on ``pred`` and return the pooled t-statistics (empty before two revolutions)."""
+    h = pred.size
+    for i in range(h):
+        stats[0, i] = lam * stats[0, i] + np.conj(pred[i]) * obs[i]
+        stats[1, i] = lam * stats[1, i] + (pred[i].real ** 2 + pred[i].imag ** 2)
+        stats[2, i] = lam * stats[2, i] + (obs[i].real ** 2 + obs[i].imag ** 2)
+    stats[3, 0] = lam * stats[3, 0] + 1.0
+    n = stats[3, 0].real
+    if n < 1.5:
+        return np.empty(0)
+    p, rss, s_re = np.empty(h), np.empty(h), np.empty(h)
+    for i in range(h):
+        s = stats[0, i]
+        p[i] = max(stats[1, i].real, 1e-300)
+        rss[i] = max(stats[2, i].real - (s.real ** 2 + s.imag ** 2) / p[i], 0.0) / (n - 1.0)
+        s_re[i] = s.real
+    noise = _window_sum(rss, half) / _window_sum(np.ones(h), half)
+    return _window_sum(s_re, half) / np.sqrt(_window_sum(p * noise / 2, half) + 1e-300)
+
+
+@numba.njit(cache=True)
+def _phase_t(stats: np.ndarray, lam: float, pred: np.ndarray, lagged: np.ndarray, obs: np.ndarray,
+             half: int) -> np.ndarray:
+    """The larger of the two regressions' t-statistics per harmonic (lags 0 and 1; empty until both are)."""
+    t_now, t_lag = _pooled_t(stats[0], lam, pred, obs, half), _pooled_t(stats[1], lam, lagged, obs, half)
+    return np.maximum(t_now, t_lag) if t_now.size and t_lag.size else np.empty(0)
+
+
 class PhaseGuard:
     """Observed vs predicted per-revolution change of the PES harmonics (complex amplitudes).
 
@@ -62,28 +106,13 @@ class PhaseGuard:
     """
 
     def __init__(self, size: int, threshold: float, forgetting: float = 0.9, pool: int = 4):
-        self.threshold, self.forgetting = threshold, forgetting
-        self._box = np.ones(2 * pool + 1)
-        self._window = np.convolve(np.ones(size), self._box, "same")
+        self.threshold, self.forgetting, self.pool, self.size = threshold, forgetting, pool, size
         self.reset()
 
     def reset(self) -> None:
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
         self._pred: np.ndarray | None = None
-        self._stats = [[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]]  # s, p, q, n for lags 0 and 1
-
-    def _t(self, stats: list, pred: np.ndarray, obs: np.ndarray) -> np.ndarray | None:
-        lam = self.forgetting
-        for j, x in enumerate((np.conj(pred) * obs, np.abs(pred) ** 2, np.abs(obs) ** 2, 1.0)):
-            stats[j] = lam * stats[j] + x
-        s, p, q, n = stats
-        if n < 1.5:
-            return None
-        p = np.maximum(p, 1e-300)
-        rss = np.maximum(q - np.abs(s) ** 2 / p, 0.0) / (n - 1.0)
-        noise = np.convolve(rss, self._box, "same") / self._window
-        return np.convolve(s.real, self._box, "same") / np.sqrt(
-            np.convolve(p * noise / 2, self._box, "same") + 1e-300)
+        self._stats = np.zeros((2, 4, self.size), dtype=complex)  # s, p, q, n for lags 0 and 1
 
     def update(self, e: np.ndarray, u: np.ndarray, r_bar: np.ndarray) -> tuple[int, float] | None:
         """Returns ``(index, cos)`` of a harmonic whose phase mismatch exceeds 90 deg, else None."""
@@ -94,12 +123,11 @@ class PhaseGuard:
         lagged, self._pred = self._pred, pred
         if lagged is None:
             return None
-        t_now, t_lag = self._t(self._stats[0], pred, obs), self._t(self._stats[1], lagged, obs)
-        if t_now is None or t_lag is None:
+        t = _phase_t(self._stats, self.forgetting, pred, lagged, obs, self.pool)
+        if not t.size:
             return None
-        t = np.maximum(t_now, t_lag)
         i = int(np.argmin(t))
         if t[i] < -self.threshold:
-            s = self._stats[0][0][i]
+            s = self._stats[0, 0, i]
             return i, float(s.real / max(abs(s), 1e-300))
         return None

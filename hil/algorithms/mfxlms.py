@@ -294,6 +294,7 @@ class MfxLmsCompensator(Compensator):
         if self.core not in CORES or self.core == "compiled" and algorithm == "rls":
             raise ParameterError("core", core, " | ".join(CORES) + " (rls: numpy)")
         self._start, self._needs_id = self._parse_groups(groups)
+        self._start_revolutions = frozenset(self._start.tolist())  # where the active set can change
         weights = np.ones(h) if step_weights is None else np.asarray(step_weights, dtype=float)
         if weights.shape != (h,) or not np.all((weights > 0) & (weights <= 1)):
             raise ParameterError("step_weights", f"shape {weights.shape}, range [{weights.min(initial=0):.3g}, "
@@ -601,15 +602,18 @@ class MfxLmsCompensator(Compensator):
             u = cu[h:] - 1j * cu[:h]
             self._check(e, u)
         self._acc_u[:], self._acc_n = 0.0, 0
+        newly_identified = False
         if identified:
             if self._revolution >= self.id_init_revolutions:
-                if not self._identified and self._guard:
+                newly_identified = not self._identified
+                if newly_identified and self._guard:
                     self._guard.reset()
                 self._identified = True
                 self.identifier.solve()
                 g = self.identifier.plant_response(np.exp(2j * np.pi * self._freq / self.info.fs_hz))
                 self._set_model(g / (1 + self._controller_response * g))
-        self._update_active()
+        if newly_identified or self._revolution in self._start_revolutions:  # else the active set stays
+            self._update_active()
 
     def _check(self, e: np.ndarray, u: np.ndarray) -> None:
         """The divergence guard; freezes the compensator on a fault."""
