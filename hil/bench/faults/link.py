@@ -173,10 +173,16 @@ def heartbeat_row(url: str, direction: str, seed: int = 5) -> dict:
             gains: list[float] = []
             ids = {HEARTBEAT_ID} if direction == UP else {STATUS_ID}
             px.set_faults(**{direction: LinkFaults(loss=1.0, ids=ids)})
-            t0, rev0 = time.perf_counter(), svc.status.revolution
-            _run_until(svc, lambda s: bool(s.faults), 20)
+            t0, rev0, first_drop = time.perf_counter(), svc.status.revolution, []
+
+            def detected_yet(s: Service) -> bool:  # up: counted from the first of our heartbeats dropped; a proxy
+                if direction == UP and not first_drop and px.counters[UP]["loss"]:  # lagging under load drops
+                    first_drop.append(s.status.revolution)  # those queued before set_faults, later
+                return bool(s.faults)
+
+            _run_until(svc, detected_yet, 20)
             detected, _ = _fault_times(svc, t0)
-            revs = svc.status.revolution - rev0
+            revs = svc.status.revolution - (first_drop[0] if first_drop else rev0)
             _run_until(svc, lambda s: gains.append(s.loop.ramp.gain) or (s.transition is None
                                                                          and s.loop.ramp.gain == 0), 10)
             px.set_faults(**{direction: LinkFaults()})
