@@ -486,3 +486,18 @@ def test_phase_guard_trips_on_a_reversed_model_and_not_on_a_right_one(harmonics)
     rev, (index, cos) = first_trip(+1.0)
     assert rev == 3 and 0 <= index < harmonics and cos < -0.99
     assert first_trip(-1.0) is None  # e = -R_bar u: the prediction holds
+
+
+def test_few_harmonics_run_with_the_guard_on_and_cancel_their_rro():
+    """Four harmonics (fewer than the guard's 9-harmonic pool, which used to raise at revolution 3) on the linear
+    loop with the exact model: the RRO at those harmonics reduced by > 90 %, as 1-59 are in
+    test_convergence_freeze_and_restart, and no fault."""
+    spectrum = np.fft.rfft(RRO)
+    spectrum[5:] = 0.0
+    rro = np.fft.irfft(spectrum, N)  # the preset's RRO at harmonics 1-4 only
+    few = np.arange(1, 5)
+    base = harmonic_rms(simulate(None, 12, rro=rro, **LOW_NOISE).pes[2 * N:], few)
+    comp = MfxLmsCompensator(INFO, 16, MODEL, harmonics="1-4")
+    run = simulate(comp, 40, rro=rro, **LOW_NOISE)
+    assert harmonic_rms(run.pes[25 * N:], few) < 0.1 * base
+    assert run.log[-1]["fault"] == "" and run.log[-1]["revolution"] == 40
