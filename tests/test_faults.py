@@ -163,7 +163,9 @@ def test_stalled_compensator_is_ramped_out_by_the_drive_and_reengages(drive):
 @pytest.mark.parametrize("trigger", ["silence", "heartbeat"])
 @pytest.mark.slow
 def test_drive_watchdog_ramps_the_injection_to_zero_in_one_revolution(trigger):
-    row = faults.watchdog_row(trigger, watchdog_s=0.05, heartbeat_revolutions=2)
+    # heartbeat: a silence watchdog far away, or a host stall of 50 ms while the node computes its queued 12
+    # revolutions trips that one first (it did once beside a CI run and a CPU-bound job)
+    row = faults.watchdog_row(trigger, watchdog_s=0.05 if trigger == "silence" else 60.0, heartbeat_revolutions=2)
     assert row["detected"] and row["recovered"]  # WATCHDOG state, disengaged, injection at zero
     assert row["ramp_samples"] == N - 1 and row["ramp_linear"]  # v (1 - j/N), j = 1..N-1, then 0
     if trigger == "silence":
