@@ -488,6 +488,22 @@ def test_phase_guard_trips_on_a_reversed_model_and_not_on_a_right_one(harmonics)
     assert first_trip(-1.0) is None  # e = -R_bar u: the prediction holds
 
 
+def test_phase_guard_raises_no_false_alarm_on_harmonics_spanning_decades():
+    """Pure-noise PES, amplitudes from 1 down to 1e-5 over 190 harmonics: no t-statistic below -3. Window sums
+    taken as differences of running totals lost the small windows (t ~ 1e139): all 5 seeds tripped (review)."""
+    from hil.algorithms.divergence import PhaseGuard
+
+    h = 190
+    scale = np.geomspace(1.0, 1e-5, h)
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        guard, r_bar = PhaseGuard(h, 3.0), scale * np.exp(1j * rng.uniform(0, 2 * np.pi, h))
+        for _ in range(40):
+            u = rng.standard_normal(h) + 1j * rng.standard_normal(h)
+            e = 0.1 * scale * (rng.standard_normal(h) + 1j * rng.standard_normal(h))  # noise, nothing to predict
+            assert guard.update(e, u, r_bar) is None
+
+
 def test_few_harmonics_run_with_the_guard_on_and_cancel_their_rro():
     """Four harmonics (fewer than the guard's 9-harmonic pool, which used to raise at revolution 3) on the linear
     loop with the exact model: the RRO at those harmonics reduced by > 90 %, as 1-59 are in

@@ -123,6 +123,15 @@ def test_compiled_core_equals_reference_while_identifying():
     assert np.allclose(comps[0].plant_estimate(), comps[1].plant_estimate(), rtol=RTOL)
 
 
+@pytest.mark.parametrize("lookahead", [0, 130])
+def test_compiled_core_equals_reference_without_and_beyond_a_revolution_of_lookahead(lookahead):
+    """L = 0 (prime emits nothing: an empty regressor block) and L > N (130 > 120: emitted blocks wrap)."""
+    comps = _pair(lookahead=lookahead)
+    feed = Feed(comps, np.random.default_rng(5), closed=True)
+    feed.prime(0)
+    feed.run(4 * N)
+
+
 def test_core_option():
     assert MfxLmsCompensator(INFO, 16, MODEL).core == "compiled"
     assert MfxLmsCompensator(INFO, 16, MODEL, algorithm="rls").core == "numpy"

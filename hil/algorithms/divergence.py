@@ -52,12 +52,12 @@ class GrowthGuard:
 @numba.njit(cache=True)
 def _window_sum(x: np.ndarray, half: int) -> np.ndarray:
     """Sum of ``x`` over the window ``i - half .. i + half`` of each ``i``, clipped at the ends."""
-    cum = np.zeros(x.size + 1)
-    for i in range(x.size):
-        cum[i + 1] = cum[i] + x[i]
-    out = np.empty(x.size)
-    for i in range(x.size):
-        out[i] = cum[min(x.size, i + half + 1)] - cum[max(0, i - half)]
+    out = np.empty(x.size)  # summed directly: a difference of running totals loses the small windows
+    for i in range(x.size):  # of harmonics whose amplitudes span decades
+        acc = 0.0
+        for j in range(max(0, i - half), min(x.size, i + half + 1)):
+            acc += x[j]
+        out[i] = acc
     return out
 
 

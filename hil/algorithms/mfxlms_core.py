@@ -72,6 +72,8 @@ def phi_block(start: int, n: int, harmonics: np.ndarray, sin_base: np.ndarray, c
     """
     big_n, h = sin_base.size, harmonics.size
     p = np.empty((n, 2 * h))
+    if n == 0:
+        return p
     rot_s, rot_c, sin, cos = np.empty(h), np.empty(h), np.empty(h), np.empty(h)
     for i in range(h):
         idx = (harmonics[i] * (start % big_n)) % big_n
@@ -217,17 +219,17 @@ def run_span(k: int, k0: int, e: np.ndarray, lookahead: int, update_block: int, 
         u_dac[:] = 0.0
         # columns of psi's products: per block applied here psi^T (theta0 - theta) and psi^T (theta1 - theta0),
         # and psi^T (-theta) (last) where no block was applied or the filter is exact
-        w = np.zeros((n2, 2 * ptr[1] + 1))
-        lo_of, hi_of = np.zeros(ptr[1], dtype=np.int64), np.zeros(ptr[1], dtype=np.int64)
+        used = 0  # the blocks that start before this sub-block ends (in order)
+        while used < ptr[1] and starts[(ptr[0] + used) % slots] < k + b:
+            used += 1
+        last = 0 if exact else 2 * used  # the column of psi^T (-theta)
+        w = np.zeros((n2, last + 1))
+        lo_of, hi_of = np.zeros(used, dtype=np.int64), np.zeros(used, dtype=np.int64)
         covered = np.zeros(b, dtype=np.bool_)
-        used = 0
-        for q in range(ptr[1]):
+        for q in range(used):
             j = (ptr[0] + q) % slots
-            if starts[j] >= k + b:
-                break
             lo, hi = max(starts[j], k), min(starts[j] + lengths[j], k + b)
             lo_of[q], hi_of[q] = lo, hi
-            used = q + 1
             if lo < hi:
                 theta0, step = thetas[j], thetas[(j + 1) % slots] - thetas[j]
                 ramp_sum = 0.0
@@ -240,13 +242,13 @@ def run_span(k: int, k0: int, e: np.ndarray, lookahead: int, update_block: int, 
                     _psi_map(coef, step, w[:, 2 * q + 1])
                 for c in range(n2):
                     acc_u[c] += theta0[c] * (hi - lo) + step[c] * ramp_sum
-        _psi_map(coef, -theta, w[:, 2 * ptr[1]])
+        _psi_map(coef, -theta, w[:, last])
         r = np.dot(p, w)
         if exact:  # ebar = e + R_bar[u_A] - psi^T theta, R_bar[u_A] the exact response to what was applied
             r_u = np.zeros(b)
             _block_filter(obs, toeplitz, powers, ctrb, x, u_dac, r_u)
             for t in range(b):
-                ebar[t] += r_u[t] + r[t, 2 * ptr[1]]
+                ebar[t] += r_u[t] + r[t, last]
         else:  # quasi-static: ebar = e + psi^T (theta_used - theta), eq. (10)
             for q in range(used):
                 j = (ptr[0] + q) % slots
@@ -255,7 +257,7 @@ def run_span(k: int, k0: int, e: np.ndarray, lookahead: int, update_block: int, 
                     ebar[t - k] += r[t - k, 2 * q] + ramp * r[t - k, 2 * q + 1]
             for t in range(b):
                 if not covered[t]:  # no block applied here: theta_used = 0
-                    ebar[t] += r[t, 2 * ptr[1]]
+                    ebar[t] += r[t, last]
         while ptr[1] > 0 and starts[ptr[0]] + lengths[ptr[0]] <= k + b:
             ptr[0], ptr[1] = (ptr[0] + 1) % slots, ptr[1] - 1
         e_rev[s:s + b] = e[i:i + b]
