@@ -72,22 +72,21 @@ class HarmonicGroup:
     needs_identification: bool = False
 
 
-def regressor_table(harmonics: np.ndarray, sectors: int) -> np.ndarray:
-    """``[sin(w_i n T) ..., cos(w_i n T) ...]`` for n = 0 .. N-1 (eq. 4 with alpha = 1), ``N x 2h``."""
-    k = np.asarray(harmonics)
-    arg = 2 * np.pi * ((k * np.arange(sectors)[:, None]) % sectors) / sectors
-    table = np.hstack([np.sin(arg), np.cos(arg)])
-    table[:, :k.size][:, 2 * k == sectors] = 0.0  # sin at Nyquist vanishes
-    return table
-
-
 def base_tables(sectors: int) -> tuple[np.ndarray, np.ndarray]:
-    """``sin, cos(2 pi m / N)``, m = 0 .. N-1, as :func:`regressor_table` computes them (sin(pi) = 0)."""
+    """``sin, cos(2 pi m / N)``, m = 0 .. N-1 (sin(pi) = 0: the sine at Nyquist vanishes)."""
     arg = 2 * np.pi * np.arange(sectors) / sectors
     sin = np.sin(arg)
     if sectors % 2 == 0:
         sin[sectors // 2] = 0.0
     return sin, np.cos(arg)
+
+
+def regressor_table(harmonics: np.ndarray, sectors: int) -> np.ndarray:
+    """``[sin(w_i n T) ..., cos(w_i n T) ...]`` for n = 0 .. N-1 (eq. 4 with alpha = 1), ``N x 2h``, from
+    :func:`base_tables` (the compiled core's source too)."""
+    sin, cos = base_tables(sectors)
+    idx = (np.asarray(harmonics) * np.arange(sectors)[:, None]) % sectors
+    return np.hstack([sin[idx], cos[idx]])
 
 
 def harmonic_coefficients(harmonics: np.ndarray, sectors: int, response: np.ndarray, alpha: np.ndarray,
