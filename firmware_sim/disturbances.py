@@ -11,8 +11,8 @@ gives bit-identical noise whatever else is switched off (the floor run).
 
 from __future__ import annotations
 
+import numba
 import numpy as np
-import scipy.signal
 
 from .preset import Preset, RroProfile
 
@@ -32,6 +32,17 @@ def rro_profile(profile: RroProfile, sectors: int) -> np.ndarray:
     return np.fft.irfft(spectrum * sectors / 2, n=sectors)
 
 
+@numba.njit(cache=True)
+def _first_order(b0: float, a1: float, x: np.ndarray, z: float) -> tuple[np.ndarray, float]:  # pragma: no cover
+    """``y[k] = b0 x[k] + a1 y[k-1]`` from the state ``z = a1 y[-1]``: scipy's ``lfilter([b0], [1, -a1])``
+    in its own order of operations (direct form II transposed), so the numbers are the same to the bit."""
+    y = np.empty(x.size)
+    for k in range(x.size):
+        y[k] = z + b0 * x[k]
+        z = a1 * y[k]
+    return y, z
+
+
 class Disturbances:
     """Disturbance generator of one drive; ``block`` must be called in sample order."""
 
@@ -44,8 +55,8 @@ class Disturbances:
             self._rro.append(rro_profile(preset.rro_switch, n))
         fs = preset.fs_hz
         a = np.exp(-2 * np.pi * preset.force_noise_hz / fs)
-        self._colour = (np.array([np.sqrt(1 - a * a)]), np.array([1.0, -a]))
-        self._force_state = np.zeros(1)
+        self._colour = (float(np.sqrt(1 - a * a)), float(a))  # unit-variance first-order low-pass
+        self._force_state = 0.0
         rng = np.random.default_rng([self.seed, 2**31])
         self._periodic_phase = rng.uniform(0, 2 * np.pi, len(preset.periodic))
         self._noise_rev = -1
@@ -67,8 +78,7 @@ class Disturbances:
             n = p.sectors
             rng = np.random.default_rng([self.seed, revolution])
             white = rng.standard_normal((2, n))
-            force, self._force_state = scipy.signal.lfilter(*self._colour, white[0] * p.force_noise,
-                                                            zi=self._force_state)
+            force, self._force_state = _first_order(*self._colour, white[0] * p.force_noise, self._force_state)
             d_out = self.rro(revolution) + white[1] * p.sensor_noise_track
             if self.periodic_on:
                 t = np.arange(revolution * n, (revolution + 1) * n) / p.fs_hz

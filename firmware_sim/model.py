@@ -14,12 +14,67 @@ so, linearised, ``pes = S (d_out - ref_offset) - R (dac_offset + force)`` with
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import cached_property
 
-import control
 import numpy as np
 import scipy.linalg
 
 from .preset import Mode, Preset
+
+
+@dataclass(frozen=True)
+class StateSpace:
+    """A single-input single-output state-space system ``(A, B, C, D)``; ``dt`` is 0 in continuous time.
+
+    The drive builds its loop in numpy alone (a drive process starts in a second, not in four: python-control
+    and ``scipy.signal`` cost three seconds to import); the products and the realisation below are
+    python-control's own, operation for operation, and ``tests/test_drive.py`` checks them bit for bit.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    dt: float = 0.0
+
+    @classmethod
+    def of(cls, a, b, c, d, dt: float = 0.0) -> StateSpace:
+        return cls(*(np.atleast_2d(np.asarray(m, dtype=float)) for m in (a, b, c, d)), float(dt))
+
+    def parallel(self, other: StateSpace) -> StateSpace:
+        """``self + other`` (python-control's ``parallel``)."""
+        n1, n2 = self.A.shape[0], other.A.shape[0]
+        a = np.zeros((n1 + n2, n1 + n2))
+        a[:n1, :n1], a[n1:, n1:] = self.A, other.A
+        return StateSpace(a, np.vstack([self.B, other.B]), np.hstack([self.C, other.C]), self.D + other.D,
+                          self.dt)
+
+    def then(self, other: StateSpace) -> StateSpace:
+        """``other * self``: ``self`` first, then ``other`` (python-control's ``series(self, other)``)."""
+        n1, n2 = self.A.shape[0], other.A.shape[0]
+        a = np.zeros((n1 + n2, n1 + n2))
+        a[:n1, :n1], a[n1:, :n1], a[n1:, n1:] = self.A, other.B @ self.C, other.A
+        return StateSpace(a, np.vstack([self.B, other.B @ self.D]), np.hstack([other.D @ self.C, other.C]),
+                          other.D @ self.D, self.dt)
+
+    def response(self, z: np.ndarray) -> np.ndarray:
+        """Frequency response at the points ``z`` (``e^{jwT}`` in discrete time)."""
+        eye = np.eye(self.A.shape[0])
+        return np.array([(self.C @ np.linalg.solve(zi * eye - self.A, self.B))[0, 0] + self.D[0, 0]
+                         for zi in np.atleast_1d(z)])
+
+    def to_control(self):
+        """The same system as a ``control.StateSpace`` (python-control imported here, when asked)."""
+        import control
+
+        return control.ss(self.A, self.B, self.C, self.D, self.dt)
+
+
+def controllable_form(num: np.ndarray, den: np.ndarray, dt: float) -> StateSpace:
+    """Realisation of ``num / den`` (equal lengths) in scipy's ``tf2ss`` form, as python-control makes it."""
+    num, den = num / den[0], den / den[0]
+    a = np.vstack([-den[None, 1:], np.eye(den.size - 2, den.size - 1)])
+    return StateSpace(a, np.eye(den.size - 1, 1), (num[1:] - num[0] * den[1:])[None, :], np.array([[num[0]]]), dt)
 
 
 def _zoh_with_delay(a: np.ndarray, b: np.ndarray, c: np.ndarray, ts: float,
@@ -68,23 +123,23 @@ def _zoh_with_delay(a: np.ndarray, b: np.ndarray, c: np.ndarray, ts: float,
     return big_a, big_b, np.hstack([c, np.zeros((1, m))])
 
 
-def plant_continuous(gain: float, modes: tuple[Mode, ...], amplifier_hz: float) -> control.StateSpace:
+def plant_continuous(gain: float, modes: tuple[Mode, ...], amplifier_hz: float) -> StateSpace:
     """Modal VCM: ``amp(s) * gain * sum g_i / (s^2 + 2 z_i w_i s + w_i^2)`` in state space."""
     blocks = []
     for m in modes:
         w = 2 * np.pi * m.freq_hz
-        blocks.append(control.ss([[0.0, 1.0], [-w * w, -2 * m.damping * w]], [[0.0], [gain * m.gain]],
-                                 [[1.0, 0.0]], [[0.0]]))
+        blocks.append(StateSpace.of([[0.0, 1.0], [-w * w, -2 * m.damping * w]], [[0.0], [gain * m.gain]],
+                                    [[1.0, 0.0]], [[0.0]]))
     g = blocks[0]
     for blk in blocks[1:]:
-        g = control.parallel(g, blk)
+        g = g.parallel(blk)
     if amplifier_hz > 0:
         wa = 2 * np.pi * amplifier_hz
-        g = control.series(control.ss([[-wa]], [[wa]], [[1.0]], [[0.0]]), g)
+        g = StateSpace.of([[-wa]], [[wa]], [[1.0]], [[0.0]]).then(g)
     return g
 
 
-def _controller(p: Preset, plant_d: control.StateSpace) -> control.StateSpace:
+def _controller(p: Preset, plant_d: StateSpace) -> StateSpace:
     """Lead-lag with integrator, optional low-pass and notches, by matched pole-zero mapping.
 
     Gain set so that ``|G C| = 1`` at the crossover frequency.
@@ -103,16 +158,10 @@ def _controller(p: Preset, plant_d: control.StateSpace) -> control.StateSpace:
     zd, pd = np.exp(np.array(zeros) * ts), np.exp(np.array(poles) * ts)
     # pad with zeros at z = -1 so the controller is biproper (as Tustin would)
     zd = np.concatenate([zd, -np.ones(len(pd) - len(zd))])
-    cd = control.zpk(zd, pd, 1.0, ts)
+    num, den = 1.0 * np.poly(zd), np.poly(pd)
     z = np.exp(1j * wc * ts)
-    loop = complex(control.evalfr(plant_d, z)) * complex(control.evalfr(cd, z))
-    return control.ss(cd / abs(loop))
-
-
-def _freqresp(sys: control.StateSpace, z: np.ndarray) -> np.ndarray:
-    a, b, c, d = (np.asarray(m, dtype=float) for m in (sys.A, sys.B, sys.C, sys.D))
-    eye = np.eye(a.shape[0])
-    return np.array([(c @ np.linalg.solve(zi * eye - a, b))[0, 0] + d[0, 0] for zi in z])
+    loop = complex(plant_d.response(z)[0]) * complex(np.polyval(num, z) / np.polyval(den, z))
+    return controllable_form(num, den * abs(loop), ts)
 
 
 def varied_modes(p: Preset, plant_index: int) -> tuple[Mode, ...]:
@@ -129,11 +178,15 @@ def varied_modes(p: Preset, plant_index: int) -> tuple[Mode, ...]:
 
 @dataclass
 class DriveModel:
-    """One drive: discrete plant and controller, and its exact frequency responses."""
+    """One drive: discrete plant and controller, and its exact frequency responses.
+
+    The loop is held in numpy (``*_realisation``); ``plant`` and ``controller`` are the same systems as
+    python-control objects, made when first asked for (benches and tests; the drive process never asks).
+    """
 
     preset: Preset
-    plant: control.StateSpace  # DAC units -> track, ZOH with input delay
-    controller: control.StateSpace  # PES [track] -> DAC units (the drive's C_F)
+    plant_realisation: StateSpace  # DAC units -> track, ZOH with input delay
+    controller_realisation: StateSpace  # PES [track] -> DAC units (the drive's C_F)
 
     @classmethod
     def from_preset(cls, preset: Preset, plant_index: int = 0) -> DriveModel:
@@ -149,11 +202,19 @@ class DriveModel:
         return cls(preset, plant, ctrl)
 
     @staticmethod
-    def _discrete_plant(p: Preset, modes: tuple[Mode, ...], ts: float) -> control.StateSpace:
+    def _discrete_plant(p: Preset, modes: tuple[Mode, ...], ts: float) -> StateSpace:
         gc = plant_continuous(p.plant_gain, modes, p.amplifier_hz)
-        a, b, c = _zoh_with_delay(np.asarray(gc.A), np.asarray(gc.B), np.asarray(gc.C), ts,
-                                  p.input_delay_s)
-        return control.ss(a, b, c, 0.0, ts)
+        return StateSpace.of(*_zoh_with_delay(gc.A, gc.B, gc.C, ts, p.input_delay_s), 0.0, ts)
+
+    @cached_property
+    def plant(self):
+        """G as a ``control.StateSpace``."""
+        return self.plant_realisation.to_control()
+
+    @cached_property
+    def controller(self):
+        """C_F as a ``control.StateSpace``."""
+        return self.controller_realisation.to_control()
 
     @property
     def fs_hz(self) -> float:
@@ -164,11 +225,11 @@ class DriveModel:
 
     def plant_response(self, freq_hz: np.ndarray) -> np.ndarray:
         """G(e^jw)."""
-        return _freqresp(self.plant, self._z(freq_hz))
+        return self.plant_realisation.response(self._z(freq_hz))
 
     def controller_response(self, freq_hz: np.ndarray) -> np.ndarray:
         """C(e^jw)."""
-        return _freqresp(self.controller, self._z(freq_hz))
+        return self.controller_realisation.response(self._z(freq_hz))
 
     def sensitivity(self, freq_hz: np.ndarray) -> np.ndarray:
         """Exact S(e^jw) = 1 / (1 + G C): map from d_out (and -ref_offset) to PES."""
@@ -193,6 +254,8 @@ class DriveModel:
         Computed by python-control on the frequency response (a dense grid up
         to Nyquist), not on polynomials, which lose precision at this order.
         """
+        import control  # only ``--describe`` and the benches ask: the drive process never imports it
+
         f = np.geomspace(1.0, self.fs_hz / 2 * 0.9999, 6000)
         frd = control.frd(self.loop_response(f), 2 * np.pi * f)
         gm, pm, _, _, _, _ = control.stability_margins(frd)
@@ -200,5 +263,5 @@ class DriveModel:
 
     def is_stable(self) -> bool:
         """Closed loop of plant and controller has all poles inside the unit circle."""
-        cl = control.feedback(self.plant * self.controller)
-        return bool(np.all(np.abs(cl.poles()) < 1.0))
+        loop = self.controller_realisation.then(self.plant_realisation)  # D = 0: the plant is strictly proper
+        return bool(np.all(np.abs(np.linalg.eigvals(loop.A - loop.B @ loop.C)) < 1.0))

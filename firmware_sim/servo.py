@@ -61,9 +61,9 @@ class ServoLoop:
     def __init__(self, model: DriveModel):
         p = model.preset
         f = np.ascontiguousarray
-        self._ap, self._bp = f(model.plant.A, dtype=float), f(np.ravel(model.plant.B), dtype=float)
-        self._cp = f(np.ravel(model.plant.C), dtype=float)
-        c = model.controller
+        g, c = model.plant_realisation, model.controller_realisation
+        self._ap, self._bp = f(g.A, dtype=float), f(np.ravel(g.B), dtype=float)
+        self._cp = f(np.ravel(g.C), dtype=float)
         self._ac, self._bc = f(c.A, dtype=float), f(np.ravel(c.B), dtype=float)
         self._cc, self._dc = f(np.ravel(c.C), dtype=float), float(np.asarray(c.D).ravel()[0])
         self.xp = np.zeros(self._ap.shape[0])

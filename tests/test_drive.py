@@ -5,6 +5,7 @@ import pytest
 
 from firmware_sim.drive import EmulatedDrive
 from firmware_sim.model import DriveModel
+from firmware_sim.preset import known_presets, load_preset
 from hil.core import Channel
 
 
@@ -93,6 +94,69 @@ def test_exact_sensitivity_matches_closed_loop_state_space(graham):
     assert np.allclose(m.sensitivity(f), ref, rtol=1e-8)
     r = m.process_sensitivity(f)
     assert np.allclose(r, m.plant_response(f) * m.sensitivity(f), rtol=1e-12)
+
+
+def _python_control_drive(p):
+    """The drive's plant and controller built with python-control (the emulator's construction until it moved
+    to numpy for a fast start): modal blocks in parallel, the amplifier in series, ``zpk`` scaled to
+    ``|G C| = 1`` at crossover, realised by ``control.ss`` (scipy's ``tf2ss``)."""
+    import control
+
+    from firmware_sim.model import _zoh_with_delay
+
+    blocks = [control.ss([[0.0, 1.0], [-(2 * np.pi * m.freq_hz) ** 2, -2 * m.damping * 2 * np.pi * m.freq_hz]],
+                         [[0.0], [p.plant_gain * m.gain]], [[1.0, 0.0]], [[0.0]]) for m in p.modes]
+    g = control.parallel(*blocks)
+    if p.amplifier_hz > 0:
+        wa = 2 * np.pi * p.amplifier_hz
+        g = control.series(control.ss([[-wa]], [[wa]], [[1.0]], [[0.0]]), g)
+    ts = 1 / p.fs_hz
+    plant = control.ss(*_zoh_with_delay(np.asarray(g.A), np.asarray(g.B), np.asarray(g.C), ts, p.input_delay_s),
+                       0.0, ts)
+    wc = 2 * np.pi * p.crossover_hz
+    zeros = [-wc / p.integrator_ratio, -wc / np.sqrt(p.lead_ratio)]
+    poles = [0.0, -wc * np.sqrt(p.lead_ratio)]
+    if p.lowpass_hz > 0:
+        poles += list(np.roots([1.0, 1.4 * 2 * np.pi * p.lowpass_hz, (2 * np.pi * p.lowpass_hz) ** 2]))
+    for n in p.notches:
+        wn = 2 * np.pi * n.freq_hz
+        zeros += list(np.roots([1.0, 2 * n.depth * n.width * wn, wn * wn]))
+        poles += list(np.roots([1.0, 2 * n.width * wn, wn * wn]))
+    zd, pd = np.exp(np.array(zeros) * ts), np.exp(np.array(poles) * ts)
+    cd = control.zpk(np.concatenate([zd, -np.ones(len(pd) - len(zd))]), pd, 1.0, ts)
+    z = np.exp(1j * wc * ts)
+    loop = complex(control.evalfr(plant, z)) * complex(control.evalfr(cd, z))
+    return plant, control.ss(cd / abs(loop))
+
+
+@pytest.mark.parametrize("name", known_presets())
+def test_drive_loop_is_python_controls_to_the_bit(name):
+    # the servo runs the numpy realisation; python-control's, made by its own operations, must be identical
+    p = load_preset(name)
+    m = DriveModel.from_preset(p)
+    for ours, ref in zip((m.plant_realisation, m.controller_realisation), _python_control_drive(p), strict=True):
+        for x, y in zip((ours.A, ours.B, ours.C, ours.D), (ref.A, ref.B, ref.C, ref.D), strict=True):
+            np.testing.assert_array_equal(x, np.asarray(y))
+    import control
+
+    assert m.is_stable() == bool(np.all(np.abs(control.feedback(m.plant * m.controller).poles()) < 1.0))
+
+
+def test_force_noise_colour_is_lfilters_to_the_bit():
+    import scipy.signal
+
+    from firmware_sim.disturbances import _first_order
+
+    rng = np.random.default_rng(5)
+    a = np.exp(-2 * np.pi * 700 / 8400)
+    b0 = np.sqrt(1 - a * a)
+    zi, z = np.zeros(1), 0.0
+    for _ in range(5):  # block after block, the state carried over
+        x = rng.standard_normal(333)
+        ref, zi = scipy.signal.lfilter([b0], [1.0, -a], x, zi=zi)
+        ours, z = _first_order(b0, a, x, z)
+        np.testing.assert_array_equal(ours, ref)
+        assert z == zi[0]
 
 
 @pytest.mark.slow

@@ -240,8 +240,8 @@ def test_correct_model_raises_no_fault():
 
 def _poor_model(delay_s):
     """The nominal model with a wrong input delay (its controller is the drive's)."""
-    plant = DriveModel.from_preset(dataclasses.replace(PRESET, input_delay_s=delay_s)).plant
-    return DriveModel(PRESET, plant, MODEL.controller)
+    plant = DriveModel.from_preset(dataclasses.replace(PRESET, input_delay_s=delay_s)).plant_realisation
+    return DriveModel(PRESET, plant, MODEL.controller_realisation)
 
 
 def test_identification_recovers_the_plant_phase():
