@@ -57,6 +57,7 @@ class Disturbances:
         a = np.exp(-2 * np.pi * preset.force_noise_hz / fs)
         self._colour = (float(np.sqrt(1 - a * a)), float(a))  # unit-variance first-order low-pass
         self._force_state = 0.0
+        _first_order(0.0, 0.0, np.zeros(1), 0.0)  # compiled (or loaded from numba's cache) before the first block
         rng = np.random.default_rng([self.seed, 2**31])
         self._periodic_phase = rng.uniform(0, 2 * np.pi, len(preset.periodic))
         self._noise_rev = -1

@@ -15,20 +15,23 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from functools import cached_property
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.linalg
 
 from .preset import Mode, Preset
 
+if TYPE_CHECKING:
+    import control
 
-@dataclass(frozen=True)
+
+@dataclass(frozen=True, eq=False)
 class StateSpace:
     """A single-input single-output state-space system ``(A, B, C, D)``; ``dt`` is 0 in continuous time.
 
-    The drive builds its loop in numpy alone (a drive process starts in a second, not in four: python-control
-    and ``scipy.signal`` cost three seconds to import); the products and the realisation below are
-    python-control's own, operation for operation, and ``tests/test_drive.py`` checks them bit for bit.
+    numpy alone, so that the drive process never imports python-control; the products and the realisation
+    below are python-control's own, operation for operation (``tests/test_drive.py`` checks them bit for bit).
     """
 
     A: np.ndarray
@@ -38,7 +41,8 @@ class StateSpace:
     dt: float = 0.0
 
     @classmethod
-    def of(cls, a, b, c, d, dt: float = 0.0) -> StateSpace:
+    def of(cls, a: object, b: object, c: object, d: object, dt: float = 0.0) -> StateSpace:
+        """From anything numpy reads as real matrices."""
         return cls(*(np.atleast_2d(np.asarray(m, dtype=float)) for m in (a, b, c, d)), float(dt))
 
     def parallel(self, other: StateSpace) -> StateSpace:
@@ -63,7 +67,7 @@ class StateSpace:
         return np.array([(self.C @ np.linalg.solve(zi * eye - self.A, self.B))[0, 0] + self.D[0, 0]
                          for zi in np.atleast_1d(z)])
 
-    def to_control(self):
+    def to_control(self) -> control.StateSpace:
         """The same system as a ``control.StateSpace`` (python-control imported here, when asked)."""
         import control
 
@@ -72,6 +76,8 @@ class StateSpace:
 
 def controllable_form(num: np.ndarray, den: np.ndarray, dt: float) -> StateSpace:
     """Realisation of ``num / den`` (equal lengths) in scipy's ``tf2ss`` form, as python-control makes it."""
+    if np.iscomplexobj(num) or np.iscomplexobj(den):  # np.poly of roots that are not exact conjugate pairs
+        raise ValueError("controllable_form: polynomials with complex coefficients (roots not in conjugate pairs)")
     num, den = num / den[0], den / den[0]
     a = np.vstack([-den[None, 1:], np.eye(den.size - 2, den.size - 1)])
     return StateSpace(a, np.eye(den.size - 1, 1), (num[1:] - num[0] * den[1:])[None, :], np.array([[num[0]]]), dt)
@@ -207,12 +213,12 @@ class DriveModel:
         return StateSpace.of(*_zoh_with_delay(gc.A, gc.B, gc.C, ts, p.input_delay_s), 0.0, ts)
 
     @cached_property
-    def plant(self):
+    def plant(self) -> control.StateSpace:
         """G as a ``control.StateSpace``."""
         return self.plant_realisation.to_control()
 
     @cached_property
-    def controller(self):
+    def controller(self) -> control.StateSpace:
         """C_F as a ``control.StateSpace``."""
         return self.controller_realisation.to_control()
 

@@ -1,5 +1,7 @@
 """The emulated drive: determinism, ground truth, RRO lines, clamping (independent computations cited)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -96,28 +98,34 @@ def test_exact_sensitivity_matches_closed_loop_state_space(graham):
     assert np.allclose(r, m.plant_response(f) * m.sensitivity(f), rtol=1e-12)
 
 
-def _python_control_drive(p):
-    """The drive's plant and controller built with python-control (the emulator's construction until it moved
-    to numpy for a fast start): modal blocks in parallel, the amplifier in series, ``zpk`` scaled to
-    ``|G C| = 1`` at crossover, realised by ``control.ss`` (scipy's ``tf2ss``)."""
+def _python_control_drive(p, modes):
+    """The drive's plant and controller built with python-control, as the emulator built them before it moved
+    to numpy (same expressions): modal blocks in parallel, the amplifier in series, ``zpk`` scaled to
+    ``|G C| = 1`` at crossover on the nominal plant, realised by ``control.ss`` (scipy's ``tf2ss``)."""
     import control
 
     from firmware_sim.model import _zoh_with_delay
 
-    blocks = [control.ss([[0.0, 1.0], [-(2 * np.pi * m.freq_hz) ** 2, -2 * m.damping * 2 * np.pi * m.freq_hz]],
-                         [[0.0], [p.plant_gain * m.gain]], [[1.0, 0.0]], [[0.0]]) for m in p.modes]
-    g = control.parallel(*blocks)
-    if p.amplifier_hz > 0:
-        wa = 2 * np.pi * p.amplifier_hz
-        g = control.series(control.ss([[-wa]], [[wa]], [[1.0]], [[0.0]]), g)
-    ts = 1 / p.fs_hz
-    plant = control.ss(*_zoh_with_delay(np.asarray(g.A), np.asarray(g.B), np.asarray(g.C), ts, p.input_delay_s),
-                       0.0, ts)
+    def discrete(modes):
+        blocks = []
+        for m in modes:
+            w = 2 * np.pi * m.freq_hz
+            blocks.append(control.ss([[0.0, 1.0], [-w * w, -2 * m.damping * w]], [[0.0], [p.plant_gain * m.gain]],
+                                     [[1.0, 0.0]], [[0.0]]))
+        g = control.parallel(*blocks)
+        if p.amplifier_hz > 0:
+            wa = 2 * np.pi * p.amplifier_hz
+            g = control.series(control.ss([[-wa]], [[wa]], [[1.0]], [[0.0]]), g)
+        a, b, c = _zoh_with_delay(np.asarray(g.A), np.asarray(g.B), np.asarray(g.C), ts, p.input_delay_s)
+        return control.ss(a, b, c, 0.0, ts)
+
+    ts = 1.0 / p.fs_hz
     wc = 2 * np.pi * p.crossover_hz
     zeros = [-wc / p.integrator_ratio, -wc / np.sqrt(p.lead_ratio)]
     poles = [0.0, -wc * np.sqrt(p.lead_ratio)]
     if p.lowpass_hz > 0:
-        poles += list(np.roots([1.0, 1.4 * 2 * np.pi * p.lowpass_hz, (2 * np.pi * p.lowpass_hz) ** 2]))
+        wl = 2 * np.pi * p.lowpass_hz
+        poles += list(np.roots([1.0, 1.4 * wl, wl * wl]))
     for n in p.notches:
         wn = 2 * np.pi * n.freq_hz
         zeros += list(np.roots([1.0, 2 * n.depth * n.width * wn, wn * wn]))
@@ -125,17 +133,33 @@ def _python_control_drive(p):
     zd, pd = np.exp(np.array(zeros) * ts), np.exp(np.array(poles) * ts)
     cd = control.zpk(np.concatenate([zd, -np.ones(len(pd) - len(zd))]), pd, 1.0, ts)
     z = np.exp(1j * wc * ts)
-    loop = complex(control.evalfr(plant, z)) * complex(control.evalfr(cd, z))
-    return plant, control.ss(cd / abs(loop))
+    nominal = discrete(p.modes)
+    loop = complex(control.evalfr(nominal, z)) * complex(control.evalfr(cd, z))
+    return discrete(modes), control.ss(cd / abs(loop))
 
 
-@pytest.mark.parametrize("name", known_presets())
-def test_drive_loop_is_python_controls_to_the_bit(name):
+def _variants():
+    """Every preset, and graham2006 changed where no preset goes: a low-pass, no notch, one mode, no amplifier,
+    an uncertain plant."""
+    g = load_preset("graham2006")
+    yield from ((name, load_preset(name), 0) for name in known_presets())
+    yield "lowpass", dataclasses.replace(g, lowpass_hz=3000.0), 0
+    yield "no-notch", dataclasses.replace(g, notches=()), 0
+    yield "one-mode", dataclasses.replace(g, modes=g.modes[:1]), 0
+    s = load_preset("shahsavari2014")
+    yield "no-amplifier", dataclasses.replace(s, amplifier_hz=0.0), 0
+    yield "uncertain-plant", s, 3
+
+
+@pytest.mark.parametrize(("name", "preset", "plant_index"), list(_variants()), ids=[v[0] for v in _variants()])
+def test_drive_loop_is_python_controls_to_the_bit(name, preset, plant_index):
     # the servo runs the numpy realisation; python-control's, made by its own operations, must be identical
-    p = load_preset(name)
-    m = DriveModel.from_preset(p)
-    for ours, ref in zip((m.plant_realisation, m.controller_realisation), _python_control_drive(p), strict=True):
-        for x, y in zip((ours.A, ours.B, ours.C, ours.D), (ref.A, ref.B, ref.C, ref.D), strict=True):
+    from firmware_sim.model import varied_modes
+
+    m = DriveModel.from_preset(preset, plant_index)
+    ref = _python_control_drive(preset, varied_modes(preset, plant_index))
+    for ours, theirs in zip((m.plant_realisation, m.controller_realisation), ref, strict=True):
+        for x, y in zip((ours.A, ours.B, ours.C, ours.D), (theirs.A, theirs.B, theirs.C, theirs.D), strict=True):
             np.testing.assert_array_equal(x, np.asarray(y))
     import control
 
