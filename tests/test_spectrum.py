@@ -12,6 +12,7 @@ from firmware_sim.preset import load_preset
 from hil.algorithms.spectrum import (
     Line,
     baseline_statistics,
+    blackman_harris,
     detect_lines,
     periods_from_hz,
     periods_from_lines,
@@ -243,3 +244,8 @@ def test_rro_change_seen_where_the_profile_switches():
     assert rro_changed(x) is None
     x[40:] += 1.0
     assert rro_changed(x) == pytest.approx(13.5, rel=0.15)
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 7, 1200, 4096 + 1])
+def test_blackman_harris_is_scipys_periodic_window_to_the_bit(n):
+    np.testing.assert_array_equal(blackman_harris(n), scipy.signal.windows.blackmanharris(n, sym=False))

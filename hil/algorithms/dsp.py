@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-import control
 import numba
 import numpy as np
 import scipy.linalg
@@ -20,6 +19,8 @@ import scipy.linalg
 from hil.core import ParameterError
 
 if TYPE_CHECKING:
+    import control
+
     from .repetitive import Plant
 
 ShapingState = tuple[float, float, float, float]

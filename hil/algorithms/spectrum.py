@@ -22,10 +22,21 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.ndimage
 import scipy.optimize
-import scipy.signal
 import scipy.stats
 
 from hil.core import ParameterError
+
+
+def blackman_harris(n: int) -> np.ndarray:
+    """The periodic 4-term Blackman-Harris window: ``scipy.signal.windows.blackmanharris(n, sym=False)``, by its
+    own operations (equal to the bit; ``scipy.signal`` is not imported for one window)."""
+    if n <= 1:
+        return np.ones(n)
+    fac = np.linspace(-np.pi, np.pi, n + 1)
+    w = np.zeros(n + 1)
+    for k, a in enumerate((0.35875, 0.48829, 0.14128, 0.01168)):
+        w += a * np.cos(k * fac)
+    return w[:-1]
 
 _GUARD_BINS = 5  # Blackman-Harris main lobe half-width (4 bins) + 1: peaks this close to a rotation harmonic are RRO
 
@@ -260,7 +271,7 @@ def detect_lines(pes: np.ndarray, sectors: int, fs_hz: float, false_alarms: floa
         raise ParameterError("floor_bins", floor_bins, "an odd integer >= 9")
     m = x.shape[0]
     e = (x - x.mean(axis=0)).ravel()
-    w = scipy.signal.windows.blackmanharris(e.size, sym=False)
+    w = blackman_harris(e.size)
     ew = e * w
     power = np.abs(np.fft.rfft(ew)) ** 2
     bins = np.arange(power.size)

@@ -7,15 +7,18 @@ lightly damped modes near Nyquist, where polynomial coefficients lose the roots.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import control
 import numpy as np
 import scipy.linalg
-import scipy.signal
 
 from hil.core import ParameterError
 from hil.model.response import FrequencyResponse
+
+# python-control and scipy.signal are imported where used (3 s of imports): a service running ILC, and a
+# reader of drive model files, never need them
+if TYPE_CHECKING:
+    import control
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,10 +69,14 @@ class RationalModel:
         n = max(self.zeros.size, self.poles.size, 1)
         z = np.concatenate([self.zeros, np.zeros(n - self.zeros.size)])
         p = np.concatenate([self.poles, np.zeros(n - self.poles.size)])
+        import scipy.signal
+
         return scipy.signal.zpk2sos(z, p, self.gain)
 
     def state_space(self) -> control.StateSpace:
         """A discrete state space of ``H`` (sections in series, then the delay chain), well conditioned."""
+        import control
+
         a, b, c, d = sos_state_space(self.sos())
         sys = control.ss(a, b, c, [[d]], 1.0 / self.fs_hz)
         if self.delay:
