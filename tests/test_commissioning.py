@@ -160,11 +160,14 @@ def test_excitation_amplitude_beyond_the_injection_limit_is_refused():
         Commissioning(info, info.sectors, amplitude=1.5)
 
 
-def drive_plan(preset: str, until: str, seed: int = 1) -> tuple[Commissioning, list[tuple[str, float]]]:
-    """Run a plan against an in-process emulated drive (look-ahead one revolution) until its stage is
-    ``until`` (or it finishes); returns the plan and (stage, peak of the step's excitation) per step."""
+def drive_plan(preset: str, until: str, seed: int = 1,
+               start_revolution: int = 0) -> tuple[Commissioning, list[tuple[str, float]]]:
+    """Run a plan against an in-process emulated drive (look-ahead one revolution), from
+    ``start_revolution`` of the drive, until its stage is ``until`` (or it finishes); returns the plan
+    and (stage, peak of the step's excitation) per step."""
     drive = EmulatedDrive(load_preset(preset), seed=seed)
     info, n = drive.info, drive.info.sectors
+    drive.run(start_revolution * n)
     plan = Commissioning(info, n)
     pending: dict[int, float] = {}
 
@@ -186,6 +189,14 @@ def drive_plan(preset: str, until: str, seed: int = 1) -> tuple[Commissioning, l
             take(plan.step.prime(k))
             steps.append((plan.stage, float(np.max(np.abs(getattr(plan.step, "excitation", np.zeros(1)))))))
     return plan, steps
+
+
+@pytest.mark.parametrize("start_revolution", [0, 7])
+def test_probes_size_an_excitation_from_any_start_revolution(start_revolution):
+    # from revolution 7 (a CI run drew it over the link) the 1-LSB probe's rounding left harmonic 30 at the
+    # FFT's residue; the estimate there was 2e15 x the truth and the plan refused graham2006
+    plan, steps = drive_plan("graham2006", "r_harmonics", start_revolution=start_revolution)
+    assert plan.error is None and plan.stage == "r_harmonics", (plan.error, steps)
 
 
 @pytest.mark.slow

@@ -314,6 +314,22 @@ def test_measurement_survives_lost_blocks_and_reports_zero_response():
         deaf.inner.result()
 
 
+def test_a_line_the_wire_rounding_took_away_carries_no_estimate():
+    # the wire's rounding can leave a line at the FFT's residue only (graham2006's 1-LSB probe from revolution 7:
+    # |x| ~ 1e-17 at harmonic 30); divided into the PES it gave an estimate 2e15 x the truth with a finite
+    # bound, commissioning sized its excitation on it, and refused the drive
+    meas = SensitivityMeasurement(drive_info(), LOOKAHEAD, revolutions=4, harmonics=[1, 2, 3])
+    k = np.arange(N)
+    for row in meas.excitation:  # line 2 taken away: what is left there is rounding
+        row -= 2 / N * np.real(np.fft.fft(row)[2] * np.exp(2j * np.pi * 2 * k / N))
+    residue = np.abs(np.fft.fft(meas.excitation, axis=1)[:, 2])
+    assert 0 < residue.max() < 1e-12 * N * np.abs(meas.excitation).max()
+    Loop(noise=0.008).run(meas, 2 * 6 * N + 3 * N, rro_profile())
+    fr = meas.result()
+    assert fr.values[1] == 0 and fr.beta_hi[1] >= NO_ESTIMATE  # no estimate: nothing was excited there
+    np.testing.assert_allclose(fr.values[[0, 2]], S_EXACT[[0, 2]], rtol=0.1)  # the others stand (noise: 0.008)
+
+
 def test_measurement_too_many_lost_blocks_and_unfinished():
     meas = SensitivityMeasurement(drive_info(), LOOKAHEAD, revolutions=2, settle=0)
     with pytest.raises(IdentificationError, match="not finished"):

@@ -28,6 +28,7 @@ from .identification import (
     IdentificationError,
     LostPesError,
     SensitivityMeasurement,
+    excited,
     next_boundary,
     pooled,
 )
@@ -427,7 +428,7 @@ class Commissioning:
             step = SensitivityMeasurement(self.info, self.lookahead, channel, harmonics, amplitude=scale * full,
                                           revolutions=revolutions, settle=settle, lines=lines, period=period,
                                           excitations=excitations, seed=7)
-            kept = np.abs(np.fft.rfft(step.excitation, axis=1))[:, harmonics].min(axis=0) > 0
+            kept = excited(np.fft.rfft(step.excitation, axis=1)[:, harmonics], step.excitation).all(axis=0)
             if kept.mean() < 0.5:  # the rounding took most lines away: smaller is no measurement
                 break
             pes = excitation_response(estimate, step.excitation)

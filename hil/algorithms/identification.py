@@ -89,6 +89,17 @@ def shaped_lines(response: FrequencyResponse) -> np.ndarray:
 NO_ESTIMATE = 1e12
 #: the cross-fade between blocks lasts 1/FADE of the first settle revolution (ours)
 FADE = 2
+#: a DFT line of an excitation below this fraction of the largest any line can be (samples x peak) is the
+#: FFT's rounding residue of a line the wire's rounding took away, not an excitation (ours: graham2006's
+#: 1-LSB probe from revolution 7 kept |x| ~ 1e-17 at harmonic 30, an estimate 2e15 x the truth, and the
+#: excitation sized on it was refused)
+EXCITED_FLOOR = 1e-9
+
+
+def excited(lines: np.ndarray, excitation: np.ndarray) -> np.ndarray:
+    """Which of the DFT ``lines`` (last axis: harmonics) of each ``excitation`` row carry an excitation."""
+    top = excitation.shape[-1] * np.max(np.abs(excitation), axis=-1)
+    return np.abs(lines) > EXCITED_FLOOR * top.reshape(top.shape + (1,) * (lines.ndim - top.ndim))
 
 
 def pooled(base: FrequencyResponse, extra: FrequencyResponse) -> FrequencyResponse:
@@ -280,18 +291,18 @@ class SensitivityMeasurement(Compensator):
         x = np.fft.fft(self.excitation, axis=-1)[:, None, h]
         diff = spectra[1::2] - spectra[0::2]  # (excitations, revolutions, harmonics): -2 H x
         complete = np.all(np.isfinite(diff), axis=-1)
-        with np.errstate(divide="ignore", invalid="ignore"):  # a line the wire's rounding left at zero
-            per_rev = np.where(np.abs(x) > 0, diff / (2 * x), np.nan)[complete]  # (pairs, harmonics)
+        on = excited(x, self.excitation)  # a line the wire's rounding took away carries no estimate
+        with np.errstate(divide="ignore", invalid="ignore"):
+            per_rev = np.where(on, diff / (2 * x), np.nan)[complete]  # (pairs, harmonics)
         if per_rev.shape[0] < 2:
             raise LostPesError(f"only {per_rev.shape[0]} complete revolution pairs of "
                                f"{self._pes.shape[0] // 2 * self.revolutions}; need >= 2 (PES blocks were lost)")
         count = np.sum(np.isfinite(per_rev), axis=0)  # estimates per harmonic
-        with np.errstate(invalid="ignore"):
-            value = np.where(count > 0, np.nanmean(per_rev, axis=0), 0)
+        value = np.where(count > 0, np.nansum(per_rev, axis=0) / np.maximum(count, 1), 0)  # nanmean, silent
         # a response line far below the PES resolution is no measurement: every line so is a deaf
         # channel; some lines so (or lines with fewer than two estimates) are lines within the noise,
         # kept with their (large) spread as bounds
-        smallest = np.min(np.where(np.abs(x) > 0, np.abs(x), np.inf), axis=(0, 1))
+        smallest = np.min(np.where(on, np.abs(x), np.inf), axis=(0, 1))
         line = 2 / n * np.abs(value) * np.where(np.isfinite(smallest), smallest, 0)
         deaf = ~(line >= 1e-3 * self.info.pes_lsb_track) | (count < 2)
         if np.all(deaf):
@@ -299,9 +310,11 @@ class SensitivityMeasurement(Compensator):
                                       f"the PES did not respond to the {self.channel.name} excitation")
         rel = per_rev / np.where(value == 0, 1e-300, value)
         sem = self.n_sigma / np.sqrt(np.maximum(count, 1))
+        spread_mag, spread_phase = np.full(h.size, NO_ESTIMATE), np.full(h.size, np.pi)  # fewer than 2: none
+        two = count >= 2
         with np.errstate(invalid="ignore"):
-            spread_mag = np.nan_to_num(np.nanstd(np.abs(rel), axis=0, ddof=1), nan=NO_ESTIMATE)
-            spread_phase = np.nan_to_num(np.nanstd(np.angle(rel), axis=0, ddof=1), nan=np.pi)
+            spread_mag[two] = np.nan_to_num(np.nanstd(np.abs(rel[:, two]), axis=0, ddof=1), nan=NO_ESTIMATE)
+            spread_phase[two] = np.nan_to_num(np.nanstd(np.angle(rel[:, two]), axis=0, ddof=1), nan=np.pi)
         beta = np.where(count < 2, NO_ESTIMATE, np.minimum(sem * spread_mag, NO_ESTIMATE))
         phi = np.where(deaf, np.pi, np.minimum(sem * spread_phase, np.pi))
         if np.all(beta >= 1):
