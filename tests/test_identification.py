@@ -330,6 +330,13 @@ def test_a_line_the_wire_rounding_took_away_carries_no_estimate():
     np.testing.assert_allclose(fr.values[[0, 2]], S_EXACT[[0, 2]], rtol=0.1)  # the others stand (noise: 0.008)
 
 
+def test_a_line_without_an_estimate_is_shaped_as_the_weakest_known_one():
+    # (1 + u) / |H| at a line left at zero would be infinite: the second pass could not be made
+    u = np.array([0.1, 0.0, 0.5])
+    fr = FrequencyResponse(np.array([1, 2, 3]), np.array([2.0, 0.0, 0.5j]), N, FS, Channel.REF, u, u, np.zeros(3))
+    np.testing.assert_allclose(shaped_lines(fr), [1.1 / 2.0, 1.5 / 0.5, 1.5 / 0.5])
+
+
 def test_measurement_too_many_lost_blocks_and_unfinished():
     meas = SensitivityMeasurement(drive_info(), LOOKAHEAD, revolutions=2, settle=0)
     with pytest.raises(IdentificationError, match="not finished"):

@@ -109,6 +109,19 @@ def test_fit_path_picks_the_lowest_good_order():
     assert chosen.fit_error < 1e-3
 
 
+def test_lines_without_an_estimate_are_no_points_of_the_fit():
+    # a measurement leaves a line it could not excite at zero (no estimate); |H_fit / 0 - 1| would be
+    # infinite at any weight, and the path refused: the fit is the one of the other lines, exactly
+    m = DriveModel.from_preset(load_preset("perez2008"))
+    fit, validation = measured(m, "S")
+    holed = [FrequencyResponse(r.harmonics, np.where(np.arange(r.harmonics.size) == 5, 0, r.values), r.sectors,
+                               r.fs_hz, r.channel) for r in (fit, validation)]
+    ours = fit_path(*holed, 0)
+    without = fit_path(*(r.lines(np.arange(r.harmonics.size) != 5) for r in (fit, validation)), 0)
+    assert np.isfinite(ours.validation_error) and ours.validation_error < 1e-3
+    assert ours.order == without.order and ours.validation_error == without.validation_error
+
+
 def test_bad_arguments():
     m = DriveModel.from_preset(load_preset("perez2008"))
     fit, validation = measured(m, "S")

@@ -80,9 +80,16 @@ def shaped_lines(response: FrequencyResponse) -> np.ndarray:
     ``|H_k| / (1 + u_k)``, with ``u_k`` the radius of the set (21)
     (:attr:`FrequencyResponse.relative_uncertainty`), is a positive lower estimate of the
     response magnitude: the shaped multisine gives every harmonic about the same PES
-    response, and a line the first pass measured poorly is not starved.
+    response, and a line the first pass measured poorly is not starved; nor is a line it could not
+    excite (no estimate): it gets the largest amplitude of the others.
     """
-    return (1 + response.relative_uncertainty) / np.abs(response.values)
+    known = response.estimated
+    if not known.any():
+        return np.ones(response.harmonics.size)
+    lines = np.ones(known.size)
+    lines[known] = (1 + response.relative_uncertainty[known]) / np.abs(response.values[known])
+    lines[~known] = lines[known].max()
+    return lines
 
 
 #: the relative bound of a line without two estimates (no information; also the cap of any line's bound)

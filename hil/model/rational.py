@@ -263,6 +263,7 @@ def fit_path(fit: FrequencyResponse, validation: FrequencyResponse, delay: int, 
         raise ParameterError("max_order", max_order, "integer >= 1 (and points >= 3)")
     if int(patience) != patience or patience < 1:
         raise ParameterError("patience", patience, "integer >= 1")
+    fit, validation = fit.lines(fit.estimated), validation.lines(validation.estimated)  # no estimate: no point
     weight = 1.0 / np.maximum(fit.relative_uncertainty, floor)
     v_weight = 1.0 / np.maximum(validation.relative_uncertainty, floor)
     models, errors = [], []

@@ -86,6 +86,16 @@ class FrequencyResponse:
         """Radius of the set (21) relative to ``|H|``: ``max(beta_lo, beta_hi, |1 - e^{j phi}|)``."""
         return np.maximum(np.maximum(self.beta_lo, self.beta_hi), 2 * np.sin(np.minimum(self.phi, np.pi) / 2))
 
+    @property
+    def estimated(self) -> np.ndarray:
+        """The lines with an estimate (a measurement leaves a line it could not excite at zero)."""
+        return self.values != 0
+
+    def lines(self, keep: np.ndarray) -> FrequencyResponse:
+        """The same response at the lines ``keep`` (a boolean mask) only."""
+        return FrequencyResponse(self.harmonics[keep], self.values[keep], self.sectors, self.fs_hz, self.channel,
+                                 self.beta_lo[keep], self.beta_hi[keep], self.phi[keep], self.revolutions)
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable form (lists and numbers)."""
         return {"harmonics": self.harmonics.tolist(), "re": self.values.real.tolist(),
