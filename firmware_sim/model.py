@@ -145,11 +145,9 @@ def plant_continuous(gain: float, modes: tuple[Mode, ...], amplifier_hz: float) 
     return g
 
 
-def _controller(p: Preset, plant_d: StateSpace) -> StateSpace:
-    """Lead-lag with integrator, optional low-pass and notches, by matched pole-zero mapping.
-
-    Gain set so that ``|G C| = 1`` at the crossover frequency.
-    """
+def controller_roots(p: Preset) -> tuple[np.ndarray, np.ndarray]:
+    """Zeros and poles of the drive's controller in ``z``: lead-lag with integrator, optional low-pass and
+    notches, by matched pole-zero mapping, padded with zeros at ``z = -1`` to be biproper (as Tustin would)."""
     ts = 1.0 / p.fs_hz
     wc = 2 * np.pi * p.crossover_hz
     zeros = [-wc / p.integrator_ratio, -wc / np.sqrt(p.lead_ratio)]
@@ -162,10 +160,15 @@ def _controller(p: Preset, plant_d: StateSpace) -> StateSpace:
         zeros += list(np.roots([1.0, 2 * n.depth * n.width * wn, wn * wn]))
         poles += list(np.roots([1.0, 2 * n.width * wn, wn * wn]))
     zd, pd = np.exp(np.array(zeros) * ts), np.exp(np.array(poles) * ts)
-    # pad with zeros at z = -1 so the controller is biproper (as Tustin would)
-    zd = np.concatenate([zd, -np.ones(len(pd) - len(zd))])
+    return np.concatenate([zd, -np.ones(len(pd) - len(zd))]), pd
+
+
+def _controller(p: Preset, plant_d: StateSpace) -> StateSpace:
+    """:func:`controller_roots` with the gain that makes ``|G C| = 1`` at the crossover frequency."""
+    zd, pd = controller_roots(p)
     num, den = 1.0 * np.poly(zd), np.poly(pd)
-    z = np.exp(1j * wc * ts)
+    ts = 1.0 / p.fs_hz
+    z = np.exp(1j * (2 * np.pi * p.crossover_hz) * ts)  # as 1j * wc * ts
     loop = complex(plant_d.response(z)[0]) * complex(np.polyval(num, z) / np.polyval(den, z))
     return controllable_form(num, den * abs(loop), ts)
 

@@ -100,11 +100,11 @@ def test_exact_sensitivity_matches_closed_loop_state_space(graham):
 
 def _python_control_drive(p, modes):
     """The drive's plant and controller built with python-control, as the emulator built them before it moved
-    to numpy (same expressions): modal blocks in parallel, the amplifier in series, ``zpk`` scaled to
-    ``|G C| = 1`` at crossover on the nominal plant, realised by ``control.ss`` (scipy's ``tf2ss``)."""
+    to numpy (same expressions): modal blocks in parallel, the amplifier in series, ``zpk`` of the controller's
+    roots scaled to ``|G C| = 1`` at crossover on the nominal plant, realised by ``control.ss`` (``tf2ss``)."""
     import control
 
-    from firmware_sim.model import _zoh_with_delay
+    from firmware_sim.model import _zoh_with_delay, controller_roots
 
     def discrete(modes):
         blocks = []
@@ -120,19 +120,8 @@ def _python_control_drive(p, modes):
         return control.ss(a, b, c, 0.0, ts)
 
     ts = 1.0 / p.fs_hz
-    wc = 2 * np.pi * p.crossover_hz
-    zeros = [-wc / p.integrator_ratio, -wc / np.sqrt(p.lead_ratio)]
-    poles = [0.0, -wc * np.sqrt(p.lead_ratio)]
-    if p.lowpass_hz > 0:
-        wl = 2 * np.pi * p.lowpass_hz
-        poles += list(np.roots([1.0, 1.4 * wl, wl * wl]))
-    for n in p.notches:
-        wn = 2 * np.pi * n.freq_hz
-        zeros += list(np.roots([1.0, 2 * n.depth * n.width * wn, wn * wn]))
-        poles += list(np.roots([1.0, 2 * n.width * wn, wn * wn]))
-    zd, pd = np.exp(np.array(zeros) * ts), np.exp(np.array(poles) * ts)
-    cd = control.zpk(np.concatenate([zd, -np.ones(len(pd) - len(zd))]), pd, 1.0, ts)
-    z = np.exp(1j * wc * ts)
+    cd = control.zpk(*controller_roots(p), 1.0, ts)
+    z = np.exp(1j * (2 * np.pi * p.crossover_hz) * ts)
     nominal = discrete(p.modes)
     loop = complex(control.evalfr(nominal, z)) * complex(control.evalfr(cd, z))
     return discrete(modes), control.ss(cd / abs(loop))
