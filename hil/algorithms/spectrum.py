@@ -26,6 +26,8 @@ import scipy.stats
 
 from hil.core import ParameterError
 
+_GUARD_BINS = 5  # Blackman-Harris main lobe half-width (4 bins) + 1: peaks this close to a rotation harmonic are RRO
+
 
 def blackman_harris(n: int) -> np.ndarray:
     """The periodic 4-term Blackman-Harris window: ``scipy.signal.windows.blackmanharris(n, sym=False)``, by its
@@ -37,8 +39,6 @@ def blackman_harris(n: int) -> np.ndarray:
     for k, a in enumerate((0.35875, 0.48829, 0.14128, 0.01168)):
         w += a * np.cos(k * fac)
     return w[:-1]
-
-_GUARD_BINS = 5  # Blackman-Harris main lobe half-width (4 bins) + 1: peaks this close to a rotation harmonic are RRO
 
 
 @dataclass(frozen=True, eq=False)
