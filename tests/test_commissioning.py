@@ -262,3 +262,52 @@ def test_mfxlms_design_keeps_the_cancelling_injection_within_the_drive_limit():
     assert peak <= INJECTION_SHARE * info.full_scale(Channel.DAC)
     # and the limit is used, not a small part of it (the list ends where the next line would cross it)
     assert peak > 0.5 * INJECTION_SHARE * info.full_scale(Channel.DAC)
+
+
+def test_line_need_brings_each_pooled_line_to_the_line_error():
+    # a pass adding need / line_error^2 of information at a line of standard error s: pooled by inverse
+    # variance (identification.pooled, an independent computation) it lands at line_error exactly, floored
+    from hil.algorithms.commissioning import LINE_ERROR, NEED_FLOOR, line_need
+    from hil.algorithms.identification import NO_ESTIMATE, pooled
+
+    h = np.arange(1, 6)
+    s = np.array([np.inf, LINE_ERROR, 2 * LINE_ERROR, 20 * LINE_ERROR, 0.5 * LINE_ERROR])
+    values = np.where(np.isfinite(s), 0.3 + 0.1j, 0)
+    beta = np.where(np.isfinite(s), 3 * s, NO_ESTIMATE)
+    prior = FrequencyResponse(h, values, 12, 1200.0, Channel.DAC, beta, beta, np.full(5, 0.01), 8)
+    need = line_need(prior, h, LINE_ERROR)
+    assert need == pytest.approx([1.0, NEED_FLOOR, 0.75, 1 - 1 / 400, NEED_FLOOR], rel=1e-12)
+    lifted = need > NEED_FLOOR
+    added = 3 * LINE_ERROR / np.sqrt(need[lifted])
+    extra = FrequencyResponse(h[lifted], np.full(lifted.sum(), 0.3 + 0.1j), 12, 1200.0, Channel.DAC,
+                              added, added, np.full(lifted.sum(), 0.01), 8)
+    assert pooled(prior, extra).beta_hi[lifted] / 3 == pytest.approx(LINE_ERROR, rel=1e-9)
+    with pytest.raises(ParameterError, match="harmonics"):
+        line_need(prior, np.array([7]), LINE_ERROR)
+
+
+def test_a_sized_excitation_is_scaled_up_to_its_limits_not_only_down():
+    # the first guess (Schroeder phases) was only ever scaled down: untuned-c's DAC excitations went out at
+    # 55 % of their |PES| room, and its R missed 1 dB. Checked here through the exact R (the emulator's)
+    from hil.algorithms.commissioning import LINE_ERROR, SIZED_FRACTION, excitation_response
+
+    plan, _ = drive_plan("untuned-c", "r_harmonics")
+    assert plan.stage == "r_harmonics", plan.error
+    m = DriveModel.from_preset(load_preset("untuned-c"))
+    info, n = plan.info, plan.info.sectors
+    h = all_harmonics(n)
+    u = np.full(h.size, 0.01)
+    exact = FrequencyResponse(h, m.process_sensitivity(h * info.fs_hz / n), n, info.fs_hz, Channel.DAC, u, u, u, 64)
+    step = plan._sized(Channel.DAC, exact, h, n, LINE_ERROR, "first")
+    pes = excitation_response(exact, step.excitation) * 1.01  # on the upper bound, as the plan checks it
+    # the PES while +x_b or -x_b runs: the baseline's RRO (its period) plus or minus the excitation's, plus
+    # the NRRO; its 3-sigma over the baseline's against the design ratio, as an excitation sigma
+    b = plan.baseline
+    rro, sigma_b = b.rro - b.rro.mean(), b.pes_3sigma / 3
+    nrro_var = sigma_b ** 2 - np.var(rro)
+    ratio = max(np.sqrt(np.var(rro + sign * x) + nrro_var) / sigma_b for x in pes for sign in (1, -1))
+    design = 1 + SIZED_FRACTION * (plan.budget.pes_3sigma_ratio - 1)
+    room = 0.75 * plan.budget.pes_abs_max_track - np.max(np.abs(plan._baseline_pes))
+    over = max(np.sqrt((ratio ** 2 - 1) / (design ** 2 - 1)), np.max(np.abs(pes)) / room)
+    full = plan.amplitude * info.full_scale(Channel.DAC)
+    assert 0.9 <= over <= 1.0 or np.max(np.abs(step.excitation)) >= 0.99 * full, over

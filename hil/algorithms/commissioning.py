@@ -50,6 +50,10 @@ PROBE_GROWTH = 8.0
 #: never beyond LIMIT_FRACTION (room for the NRRO's spread from one budget window to the next)
 TARGET_FRACTION = 0.3
 LIMIT_FRACTION = 0.6
+#: the sized stages (shaped on an estimate, their PES checked before they are sent) go this far: the
+#: probes' 30 % leaves room for their cruder prediction (45 % for probes too stalled perez2008's at the
+#: wire's resolution)
+SIZED_FRACTION = 0.45
 #: the budget's PES 3-sigma is taken over at least this many samples (whole revolutions): its relative
 #: standard error is then about 1 / sqrt(2 x 1024) = 2 % for white noise
 WINDOW_SAMPLES = 1024
@@ -57,6 +61,9 @@ PROBES = 8
 #: shares of a channel's time taken by its sized stages: the first shaped pass, its refinement, the lines
 #: the refinement left above LINE_ERROR measured again alone (pooled in), the grid
 STAGE_SHARES = {"first": 0.2, "refine": 0.35, "focus": 0.15, "grid": 0.3}
+#: a line an earlier pass measured to LINE_ERROR still gets this share of a pass's information (a lower
+#: bound of the need: its stated uncertainty is itself an estimate from the spread of a few estimates)
+NEED_FLOOR = 0.05
 #: measurements run again, in all, when their PES was lost (a link fault) before commissioning gives up
 REDO = 2
 #: baselines recorded again when the RRO changed within one, before commissioning gives up
@@ -146,6 +153,23 @@ def excitation_response(response: FrequencyResponse, excitation: np.ndarray) -> 
     h = mag * np.exp(1j * phase)
     h[0] = 0.0
     return -np.fft.irfft(np.fft.rfft(x, axis=1) * h, n=period, axis=1)
+
+
+def line_need(prior: FrequencyResponse, harmonics: np.ndarray, line_error: float,
+              n_sigma: float = 3.0) -> np.ndarray:
+    """Information a pass pooled with ``prior`` must add at each of ``harmonics``, in units of ``1 / line_error^2``.
+
+    Pooled by inverse variance (:func:`~.identification.pooled`), a line of standard error ``s`` (its
+    ``n_sigma`` bound over ``n_sigma``) reaches ``line_error`` once the pass adds ``1 / line_error^2 -
+    1 / s^2``: ``1`` for a line without an estimate, :data:`NEED_FLOOR` at least. The pass's power and
+    averaging follow it (ours: the plan's passes had shared their power equally over lines the first had
+    measured well and lines it had left far above the line error).
+    """
+    at = np.searchsorted(prior.harmonics, harmonics)
+    if not np.array_equal(prior.harmonics[np.minimum(at, prior.harmonics.size - 1)], harmonics):
+        raise ParameterError("harmonics", harmonics, f"a subset of the prior's {prior.harmonics.tolist()}")
+    s = np.where(prior.estimated[at], prior.relative_uncertainty[at] / n_sigma, np.inf)
+    return np.clip(1 - (line_error / np.maximum(s, 1e-300)) ** 2, NEED_FLOOR, 1.0)
 
 
 class Commissioning:
@@ -281,14 +305,14 @@ class Commissioning:
             return
         if self._phase == "first":
             self._first = step.result()  # shaped by the probe, whose high lines may have been lost in the noise
-            self._start_sized(channel, self._first, "refine")
+            self._start_sized(channel, self._first, "refine", prior=self._first)
             return
         if self._phase == "refine":
             refined = pooled(self._first, step.result())  # the first pass's estimates count too
             weak = refined.relative_uncertainty > step.n_sigma * LINE_ERROR
             if weak.any():  # the lines the shaping left short (a line within the noise was shaped on its bound)
                 self._refined = refined
-                self._start_sized(channel, refined, "focus", refined.harmonics[weak])
+                self._start_sized(channel, refined, "focus", refined.harmonics[weak], prior=refined)
             else:
                 self._start_sized(channel, refined, "grid")
             return
@@ -309,8 +333,9 @@ class Commissioning:
             self._result = self._build()
 
     def _start_sized(self, channel: Channel, estimate: FrequencyResponse, phase: str,
-                     harmonics: np.ndarray | None = None) -> None:
-        """Start ``phase`` of ``channel``'s sized stages (first, refine, focus, grid), shaped on ``estimate``."""
+                     harmonics: np.ndarray | None = None, prior: FrequencyResponse | None = None) -> None:
+        """Start ``phase`` of ``channel``'s sized stages (first, refine, focus, grid), shaped on ``estimate``;
+        ``prior``: the estimate the pass will be pooled with (its lines' power follows what they still need)."""
         key, n = _key(channel), self.info.sectors
         self._phase = phase
         if phase == "grid":
@@ -321,7 +346,7 @@ class Commissioning:
             return
         stage = f"{key}_harmonics" if phase == "first" else f"{phase}_{key}_harmonics"
         harmonics = all_harmonics(n) if harmonics is None else harmonics
-        self._start(stage, self._sized(channel, estimate, harmonics, n, LINE_ERROR, phase))
+        self._start(stage, self._sized(channel, estimate, harmonics, n, LINE_ERROR, phase, prior))
 
     def _start(self, stage: str, step: Compensator) -> None:
         self.stage, self.step = stage, step
@@ -377,8 +402,9 @@ class Commissioning:
         return self._allotment[channel] * STAGE_SHARES[stage]
 
     def _sized(self, channel: Channel, estimate: FrequencyResponse, harmonics: np.ndarray, period: int,
-               line_error: float, stage: str) -> SensitivityMeasurement:
-        """A shaped multisine at the amplitude the budget allows, averaged long enough for ``line_error``."""
+               line_error: float, stage: str, prior: FrequencyResponse | None = None) -> SensitivityMeasurement:
+        """A shaped multisine at the amplitude the budget allows, averaged long enough for ``line_error``
+        (pooled with ``prior``, when given, at its lines: see :func:`line_need`)."""
         f = harmonics * self.info.fs_hz / period
         # lines without two estimates carry no information: their neighbours' is interpolated instead
         known = estimate.beta_hi < NO_ESTIMATE
@@ -398,7 +424,10 @@ class Commissioning:
         # below 1), on its upper bound where the line was within the noise
         noise = self._line_noise(f, period)  # std of one period's DFT line of the PES noise, per line
         shaped_on = np.where(unc < 1, mag, mag * (1 + unc))
-        lines = noise / np.maximum(shaped_on, 1e-12 * shaped_on.max())
+        # after a first pass, each line's power follows the information it still needs: a line measured
+        # well gets little, one left far above the line error most
+        need = np.ones(harmonics.size) if prior is None else line_need(prior, harmonics, line_error)
+        lines = np.sqrt(need) * noise / np.maximum(shaped_on, 1e-12 * shaped_on.max())
         full = self.amplitude * self.info.full_scale(channel)
         probe = SensitivityMeasurement(self.info, self.lookahead, channel, harmonics, amplitude=full,
                                        revolutions=2, settle=1, lines=lines, period=period)
@@ -408,42 +437,61 @@ class Commissioning:
         if room <= 0:
             raise CommissioningError(f"the baseline alone reaches |PES| {np.max(np.abs(self._baseline_pes)):.3f} "
                                      f"track: no room under the budget's {self.budget.pes_abs_max_track:g} track")
-        scale = min(1.0, self._target_sigma() / sigma, room / peak)
-        # amplitude traded for time: periods needed for line_error at every line, from the baseline's noise
-        # the averaging is counted on the lower bound of each line (where the estimate is unsure, the drive
-        # may answer less than it says), at least a quarter of the estimate
-        signal = np.abs(np.fft.rfft(excitation_response(nominal, probe.excitation) * scale, axis=1))[:, harmonics]
-        signal = signal.min(axis=0) * np.maximum(1 - unc, 0.25)
-        pairs = int(np.ceil(np.max((noise / (np.sqrt(2) * signal * line_error)) ** 2)))
+        target = self._target_sigma(SIZED_FRACTION)
         excitations, settle = 4, 1
+
+        def measurement(scale: float, revolutions: int = 2) -> SensitivityMeasurement:
+            return SensitivityMeasurement(self.info, self.lookahead, channel, harmonics, amplitude=scale * full,
+                                          revolutions=revolutions, settle=settle, lines=lines, period=period,
+                                          excitations=excitations, seed=7)
+
+        # the wire's rounding and the phases change the excitation's PES: the one that will be sent is
+        # checked, and scaled to the limits both ways (the first guess, from Schroeder phases, left untuned-c's
+        # DAC excitations at 55 % of their room)
+        scale = min(1.0, target / sigma, room / peak)
+        # the excitation's PES adds to the RRO, whose period it shares: over a window the +x blocks take
+        # their cross term with one sign and the -x blocks with the other, so the worse sign is checked
+        # (ours: perez2008's few sectors left a cross term that took its windows 21 % past the target)
+        rro = np.tile(self.baseline.rro - self.baseline.rro.mean(), period // self.info.sectors)
+        chosen, best = 0.0, (np.inf, 0.0)
+        for _ in range(8):
+            step = measurement(scale)
+            kept = excited(np.fft.rfft(step.excitation, axis=1)[:, harmonics], step.excitation).all(axis=0)
+            if kept.mean() < 0.5:  # the rounding took most lines away: smaller is no measurement
+                break
+            pes = excitation_response(estimate, step.excitation)
+            cross = np.abs((pes - pes.mean(axis=1, keepdims=True)) @ rro) / period
+            sigma = float(np.sqrt(np.var(pes, axis=1) + 2 * cross).max())
+            over = max(sigma / target, float(np.max(np.abs(pes))) / room)
+            if over > 1.0:
+                best = min(best, (over, scale))
+                scale /= 1.1 * over
+                continue
+            chosen = max(chosen, scale)
+            if over >= 0.9 or scale >= 1.0:
+                break
+            scale = min(1.0, scale / (1.02 * over))
+        if not chosen:
+            # a drive whose one LSB already moves the PES a lot: the rounding, not the amplitude, sets the
+            # excitation's PES; the smallest one is taken while it stays within the budget's limit
+            over, chosen = best
+            if not (chosen and over * target <= self._target_sigma(LIMIT_FRACTION)):
+                raise CommissioningError(f"no {channel.name} excitation fits the budget (the smallest one the "
+                                         f"wire's resolution allows is predicted {over:.2f} x the design target)")
+        # amplitude traded for time: periods needed for line_error at every line, from the baseline's noise;
+        # the averaging is counted on the lower bound of each line (where the estimate is unsure, the drive
+        # may answer less than it says), at least a quarter of the estimate, and on the weakest excitation
+        sent = measurement(chosen).excitation
+        signal = np.abs(np.fft.rfft(excitation_response(nominal, sent), axis=1))[:, harmonics]
+        signal = signal.min(axis=0) * np.maximum(1 - unc, 0.25)
+        pairs = int(np.ceil(np.max(need * (noise / (np.sqrt(2) * signal * line_error)) ** 2)))
         revolutions = max(2, -(-pairs // excitations))
         # the schedule takes (2 excitations (settle + revolutions) + 1) periods
         # within the stage's share, and within 90 % of what is really left (the transitions between steps
         # take drive time too: untuned-b ran out of its 120 s in its last stage)
         left = 0.9 * (self.budget.seconds * self.info.fs_hz - self.samples)
         fit = (min(self._allotted(channel, stage), left) / period - 1 - 2 * excitations * settle) // (2 * excitations)
-        revolutions = int(min(revolutions, max(2, fit)))
-        best = (np.inf, None)
-        for _ in range(8):  # the wire's rounding changes the excitation: check the one that will be sent
-            step = SensitivityMeasurement(self.info, self.lookahead, channel, harmonics, amplitude=scale * full,
-                                          revolutions=revolutions, settle=settle, lines=lines, period=period,
-                                          excitations=excitations, seed=7)
-            kept = excited(np.fft.rfft(step.excitation, axis=1)[:, harmonics], step.excitation).all(axis=0)
-            if kept.mean() < 0.5:  # the rounding took most lines away: smaller is no measurement
-                break
-            pes = excitation_response(estimate, step.excitation)
-            over = max(float(np.std(pes, axis=1).max()) / self._target_sigma(), float(np.max(np.abs(pes))) / room)
-            if over <= 1.0:
-                return step
-            best = min(best, (over, step), key=lambda b: b[0])
-            scale /= 1.1 * over
-        # a drive whose one LSB already moves the PES a lot: the rounding, not the amplitude, sets the
-        # excitation's PES; the smallest one is taken while it stays within the budget's limit
-        over, step = best
-        if step is not None and over * self._target_sigma() <= self._target_sigma(LIMIT_FRACTION):
-            return step
-        raise CommissioningError(f"no {channel.name} excitation fits the budget (the smallest one the wire's "
-                                 f"resolution allows is predicted {over:.2f} x the design target)")
+        return measurement(chosen, int(min(revolutions, max(2, fit))))
 
     def _line_noise(self, freq_hz: np.ndarray, period: int) -> np.ndarray:
         """Std of the PES noise's DFT line over one excitation period, interpolated from the baseline."""
