@@ -311,3 +311,39 @@ def test_a_sized_excitation_is_scaled_up_to_its_limits_not_only_down():
     over = max(np.sqrt((ratio ** 2 - 1) / (design ** 2 - 1)), np.max(np.abs(pes)) / room)
     full = plan.amplitude * info.full_scale(Channel.DAC)
     assert 0.9 <= over <= 1.0 or np.max(np.abs(step.excitation)) >= 0.99 * full, over
+
+
+def test_a_step_the_runtime_restarts_is_refused_when_its_time_is_gone():
+    # a link fault recovered restarts the measurement in progress (its snapshot is empty): an --all bench run
+    # under load restarted untuned-b's s_grid at ~95 s and ran into the 120 s budget without saying why
+    info = drive_info(load_preset("graham2006"))
+    n = info.sectors
+    rng = np.random.default_rng(1)
+
+    def plan_at_probe(seconds: float) -> Commissioning:
+        plan = Commissioning(info, n, Budget(baseline_revolutions=16, seconds=seconds))
+        for r in range(17):
+            plan.step.process(r * n, 0.01 * rng.standard_normal(n))
+            plan.revolution(0.01 * rng.standard_normal(n))
+        assert plan.advance() and plan.stage == "probe_dac"
+        return plan
+
+    def run_then_restart(plan: Commissioning, k: int) -> tuple[int, str | None]:
+        plan.step.prime(k)
+        for r in range(3):  # three revolutions of the probe's 13, then the supervisor's restore({})
+            plan.step.process(k + r * n, 0.01 * rng.standard_normal(n))
+            assert plan.revolution(0.01 * rng.standard_normal(n)) is None
+        plan.step.restore({})
+        k += 3 * n
+        plan.step.process(k, 0.01 * rng.standard_normal(n))
+        return k + n, plan.revolution(0.01 * rng.standard_normal(n))
+
+    plan = plan_at_probe(25 * n / info.fs_hz)  # 25 revolutions: 4 are left at the restart, 13 needed
+    _, why = run_then_restart(plan, 17 * n)
+    assert why is not None and "probe_dac: restarted by a link fault" in why and "needs" in why, why
+    plan, k = plan_at_probe(120.0), 17 * n
+    for _ in range(2):  # REDO = 2 restarts are run again
+        k, why = run_then_restart(plan, k)
+        assert why is None
+    _, why = run_then_restart(plan, k)
+    assert why is not None and "restarted by link faults" in why, why

@@ -208,6 +208,7 @@ class Commissioning:
         #: revolutions in the budget's 3-sigma window
         self.window = -(-WINDOW_SAMPLES // info.sectors)
         self._recent: list[np.ndarray] = []
+        self._watched: tuple[Compensator | None, int | None] = (None, None)  # the step, and where it started
 
     # ---- what the runtime calls ------------------------------------------------------------
     @property
@@ -223,6 +224,9 @@ class Commissioning:
         ``|PES|`` is checked on every sample.
         """
         self.samples += pes.size
+        restarted = self._restarted()
+        if restarted:
+            return restarted
         if self.baseline is None:
             return None
         self._recent.append(np.asarray(pes, dtype=float))
@@ -237,6 +241,24 @@ class Commissioning:
             return f"|PES| {peak:.3f} track >= budget {self.budget.pes_abs_max_track:g} track"
         if self.samples > self.budget.seconds * self.info.fs_hz:
             return f"drive time {self.samples / self.info.fs_hz:.1f} s > budget {self.budget.seconds:g} s"
+        return None
+
+    def _restarted(self) -> str | None:
+        """Why the running step cannot run again, when the runtime restarted it (a link fault recovered: a
+        measurement in progress starts again from its next boundary); counted with the redone measurements."""
+        start = getattr(self.step, "start", None)
+        step, was = self._watched
+        if step is not self.step or start is not None:
+            self._watched = (self.step, start)
+        if step is not self.step or None in (was, start) or start == was:
+            return None
+        self._redone += 1
+        need, left = self.step.end - start, self.budget.seconds * self.info.fs_hz - self.samples
+        if self._redone > REDO:
+            return f"{self.stage}: restarted by link faults, {self._redone - 1} measurements run again before"
+        if need > left:
+            return (f"{self.stage}: restarted by a link fault at {self.samples / self.info.fs_hz:.1f} s of drive time; "
+                    f"it needs {need / self.info.fs_hz:.1f} s, {left / self.info.fs_hz:.1f} s are left")
         return None
 
     def abort(self, why: str) -> None:
@@ -257,6 +279,7 @@ class Commissioning:
                 self.error = f"{self.stage}: {exc}; no drive time left to run it again"
             else:
                 self.step.restore({})  # the same measurement again, from the next boundary it sees
+                self._watched = (self.step, None)  # counted here, not again as a restart by the runtime
         except (CommissioningError, IdentificationError, ParameterError) as exc:
             self.error = f"{self.stage}: {exc}"
         return True
