@@ -244,24 +244,68 @@ def test_a_measurement_whose_pes_was_lost_is_run_again_then_refused():
 def test_mfxlms_design_keeps_the_cancelling_injection_within_the_drive_limit():
     # untuned-b: flat RRO to N/2 and a small R far above the bandwidth; cancelling every line above the
     # noise would take a DAC injection beyond the drive's limit (clipped, the adaptation wound up: PES
-    # 3-sigma 14 % -> 187 %). The design keeps the cheapest lines whose injection (computed independently
-    # here from the model's RRO and R) peaks within INJECTION_SHARE of the full scale
-    from hil.algorithms.design import INJECTION_SHARE, baseline_of, design_mfxlms
+    # 3-sigma 14 % -> 187 %). On DAC the design keeps the cheapest lines whose injection (computed
+    # independently here from the model's RRO and R) peaks within INJECTION_SHARE of the full scale; the
+    # REF channel (S ~ 1 there) carries every line, so the design cancels on REF
+    from hil.algorithms.design import INJECTION_SHARE, affordable_harmonics, baseline_of, design_mfxlms
     from hil.algorithms.spectrum import rro_harmonics
     from hil.bench.truth import truth_model
 
     model = truth_model("untuned-b", seed=1, revolutions=64)
     info, n = model.info, model.info.sectors
-    design = design_mfxlms(model, info, n)
-    kept = np.array(design["harmonics"])
     above_noise = rro_harmonics(baseline_of(model))
-    assert 0 < kept.size < above_noise.size and set(kept) <= set(above_noise)
-    spectrum = np.zeros(n // 2 + 1, dtype=complex)
-    spectrum[kept] = np.fft.rfft(model.rro)[kept] / model.process_sensitivity(kept * info.fs_hz / n)
-    peak = np.max(np.abs(np.fft.irfft(spectrum, n)))
-    assert peak <= INJECTION_SHARE * info.full_scale(Channel.DAC)
-    # and the limit is used, not a small part of it (the list ends where the next line would cross it)
-    assert peak > 0.5 * INJECTION_SHARE * info.full_scale(Channel.DAC)
+    for channel, path in ((Channel.DAC, model.process_sensitivity), (Channel.REF, model.sensitivity)):
+        kept = affordable_harmonics(model, info, above_noise, channel)
+        assert 0 < kept.size <= above_noise.size and set(kept) <= set(above_noise)
+        spectrum = np.zeros(n // 2 + 1, dtype=complex)
+        spectrum[kept] = np.fft.rfft(model.rro)[kept] / path(kept * info.fs_hz / n)
+        assert np.max(np.abs(np.fft.irfft(spectrum, n))) <= INJECTION_SHARE * info.full_scale(channel)
+        if channel is Channel.DAC:
+            assert kept.size < above_noise.size
+    design = design_mfxlms(model, info, n)
+    assert design["channel"] == "REF" and design["harmonics"] == above_noise.tolist()
+    assert design_mfxlms(truth_model("graham2006", seed=1, revolutions=64), info, n)["channel"] == "DAC"
+
+
+def test_mfxlms_on_the_ref_channel_reaches_the_floor_where_the_dac_cannot_carry_it():
+    # untuned-b with the design's defaults: on DAC (188 of 247 harmonics) the service ended at 3.76 x the
+    # floor; on REF, S the secondary path, within the 1.15 x the floor of the same revolutions
+    # (hil.bench.truth.floor_run: the same drive and seed with its RRO switched off)
+    from hil.bench.truth import floor_run, truth_model
+
+    p = load_preset("untuned-b")
+    model = truth_model("untuned-b", seed=1, revolutions=64)
+    drive = EmulatedDrive(p, seed=1)
+    info, n = drive.info, drive.info.sectors
+    comp = registry.build("mfxlms", info, n, {}, model)
+    assert comp.channel is Channel.REF
+    pending: dict[int, float] = {}
+
+    def take(inj) -> None:
+        assert inj.channel is Channel.REF
+        pending.update((inj.first_sample + j, float(v)) for j, v in enumerate(inj.values))
+
+    take(comp.prime(0))
+    revs, pes = 200, []
+    for r in range(revs):
+        values = np.array([pending.pop(r * n + j, 0.0) for j in range(n)])
+        pes.append(drive.run(n, Channel.REF, values))
+        take(comp.process(r * n, pes[-1]))
+    floor = np.asarray(floor_run(p, 1, 0, 0, revs)).reshape(revs, n)
+    last = slice(revs - 64, revs)
+    assert np.std(np.array(pes)[last]) <= 1.15 * np.std(floor[last])
+    assert np.std(np.array(pes)[:16]) > 2 * np.std(floor[:16])  # it started from the RRO, not from the floor
+
+
+def test_mfxlms_channel_and_identification_on_ref_are_checked():
+    model = _model("graham2006")
+    info = model.info
+    with pytest.raises(ParameterError, match="channel"):
+        MfxLmsCompensator(info, info.sectors, model, harmonics=[1, 2], channel="SPI")
+    with pytest.raises(ParameterError, match="identification"):
+        MfxLmsCompensator(info, info.sectors, model, harmonics=[1, 2], channel="REF", identification=True)
+    comp = MfxLmsCompensator(info, info.sectors, model, harmonics=[1, 2], channel="REF")
+    assert comp.channel is Channel.REF and comp._limit <= info.full_scale(Channel.REF)
 
 
 def test_line_need_brings_each_pooled_line_to_the_line_error():

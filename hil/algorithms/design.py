@@ -24,7 +24,7 @@ DESIRED = 0.95
 #: relative model error above which an MFX-LMS harmonic adapts at a reduced step (0.3 took shahsavari2014's
 #: worst plant 49 revolutions to 1.15 x the floor, 1.0 took 11)
 TRUSTED_ERROR = 1.0
-#: share of the DAC full scale the cancelling lines of MFX-LMS may add up to
+#: share of the channel's full scale the cancelling lines of MFX-LMS may add up to
 INJECTION_SHARE = 0.8
 #: the paper's initialisation period before the less trusted harmonics start (Fig. 8) [revolutions]
 INITIALISATION = 7
@@ -38,14 +38,14 @@ def design_ilc(model: DriveModelFile, info: DriveInfo, lookahead: int, revolutio
             "target_3sigma": 2 * model.floor_3sigma / np.sqrt(revolutions)}
 
 
-def r_uncertainty(model: DriveModelFile, harmonics: np.ndarray) -> np.ndarray:
-    """Relative error to allow for in ``R`` at the harmonics: the measurement's, or a 2 % resonance shift's."""
-    spin = model.info.spin_hz
-    f = np.asarray(harmonics) * spin
-    r = model.process_sensitivity(f)
-    shift = np.max([np.abs(model.process_sensitivity(f * (1 + s * RESONANCE_SHIFT_PCT / 100)) / r - 1)
-                    for s in (-1, 1)], axis=0)
-    meas = model.r_measured
+def path_uncertainty(model: DriveModelFile, harmonics: np.ndarray, channel: Channel = Channel.DAC) -> np.ndarray:
+    """Relative error to allow for in the path of ``channel`` (``R`` on DAC, ``S`` on REF) at the harmonics:
+    the measurement's, or a 2 % resonance shift's."""
+    f = np.asarray(harmonics) * model.info.spin_hz
+    path = model.fitted(channel)
+    h = path.response(f)
+    shift = np.max([np.abs(path.response(f * (1 + s * RESONANCE_SHIFT_PCT / 100)) / h - 1) for s in (-1, 1)], axis=0)
+    meas = model.measured(channel)
     u = np.interp(harmonics, meas.harmonics, meas.relative_uncertainty)
     return np.maximum(u, shift)
 
@@ -58,20 +58,22 @@ def baseline_of(model: DriveModelFile) -> Baseline:
                     int(model.commissioning.get("baseline_revolutions", 2)))
 
 
-def affordable_harmonics(model: DriveModelFile, info: DriveInfo, harmonics: np.ndarray) -> np.ndarray:
-    """The harmonics whose cancelling DAC injection fits the drive's injection limit, cheapest first (ours).
+def affordable_harmonics(model: DriveModelFile, info: DriveInfo, harmonics: np.ndarray,
+                         channel: Channel = Channel.DAC) -> np.ndarray:
+    """The harmonics whose cancelling injection on ``channel`` fits the drive's injection limit, cheapest first
+    (ours).
 
-    Cancelling the baseline's RRO line ``X_k`` at the PES takes the DAC line ``X_k / R_k``; where ``R`` is
-    small (far above the bandwidth) that can exceed the injection limit, and a clipped injection winds the
-    adaptation up (untuned-b, flat RRO to N/2: PES 3-sigma 14 % -> 187 % within 30 revolutions). The
-    harmonics are taken in order of ``|X_k / R_k|`` while the peak of the injection they make together
-    (one revolution, computed) stays within ``INJECTION_SHARE`` of the DAC full scale.
+    Cancelling the baseline's RRO line ``X_k`` at the PES takes the line ``X_k / H_k`` (``H`` = ``R`` on DAC,
+    ``S`` on REF); where ``R`` is small (far above the bandwidth) that can exceed the injection limit, and a
+    clipped injection winds the adaptation up (untuned-b, flat RRO to N/2: PES 3-sigma 14 % -> 187 % within
+    30 revolutions). The harmonics are taken in order of ``|X_k / H_k|`` while the peak of the injection
+    they make together (one revolution, computed) stays within ``INJECTION_SHARE`` of the full scale.
     """
     n = info.sectors
     k = np.asarray(harmonics)
-    lines = np.fft.rfft(model.rro)[k] / model.process_sensitivity(k * info.fs_hz / n)
+    lines = np.fft.rfft(model.rro)[k] / model.fitted(channel).response(k * info.fs_hz / n)
     order = np.argsort(np.abs(lines))
-    limit = INJECTION_SHARE * info.full_scale(Channel.DAC)
+    limit = INJECTION_SHARE * info.full_scale(channel)
     spectrum = np.zeros(n // 2 + 1, dtype=complex)
     kept = 0
     for i, j in enumerate(order):
@@ -83,19 +85,29 @@ def affordable_harmonics(model: DriveModelFile, info: DriveInfo, harmonics: np.n
 
 
 def design_mfxlms(model: DriveModelFile, info: DriveInfo, lookahead: int) -> dict[str, Any]:
-    """``MfxLmsCompensator`` arguments from the baseline's RRO, the measured ``R`` and the floor."""
+    """``MfxLmsCompensator`` arguments from the baseline's RRO, the measured path and the floor.
+
+    On the DAC channel, the paper's, unless its injection limit cannot carry the cancelling lines of every
+    harmonic and the REF channel carries more of them (ours: untuned-b's flat RRO to N/2, where ``R`` is
+    small, ended at 3.76 x the floor on DAC with 188 of 247 harmonics).
+    """
     harmonics = rro_harmonics(baseline_of(model))
     if harmonics.size == 0:
         raise ParameterError("harmonics", "none above the noise", "an RRO line above the baseline's noise: "
                              "nothing to cancel (commission again with more baseline revolutions?)")
-    harmonics = affordable_harmonics(model, info, harmonics)
-    weights = np.minimum(1.0, TRUSTED_ERROR / np.maximum(r_uncertainty(model, harmonics), 1e-12))
+    channel, kept = Channel.DAC, affordable_harmonics(model, info, harmonics)
+    if kept.size < harmonics.size:
+        on_ref = affordable_harmonics(model, info, harmonics, Channel.REF)
+        if on_ref.size > kept.size:
+            channel, kept = Channel.REF, on_ref
+    harmonics = kept
+    weights = np.minimum(1.0, TRUSTED_ERROR / np.maximum(path_uncertainty(model, harmonics, channel), 1e-12))
     trusted, later = harmonics[weights >= 1], harmonics[weights < 1]
     groups = [g for g in ({"harmonics": trusted.tolist(), "start_revolution": 0},
                           {"harmonics": later.tolist(), "start_revolution": INITIALISATION}) if g["harmonics"]]
     v_d = (DESIRED * model.floor_3sigma / 3) ** 2
     return {"model": model, "harmonics": harmonics.tolist(), "groups": groups, "step_weights": weights,
-            "v_d": v_d, "band": 2.0, "v_h_revolutions": 8}
+            "v_d": v_d, "band": 2.0, "v_h_revolutions": 8, "channel": channel.name}
 
 
 def design_arc(model: DriveModelFile, info: DriveInfo, lookahead: int,

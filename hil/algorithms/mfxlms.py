@@ -1,6 +1,9 @@
 # Over 500 lines: one compensator (MfxLmsCompensator is ~500 of them: staging, step size, tables, persistence).
 """MFX-LMS adaptive repetitive control (Shahsavari, Keikha, Zhang, Horowitz, DSCC 2014), on Channel.DAC.
 
+On Channel.REF (ours: where the DAC cannot carry the cancelling injection) the same algebra runs with
+the secondary path ``S`` in place of ``R_bar`` (``pes = S (d - r)``); the identification is DAC's only.
+
 The plug-in injects ``u_A = theta^T phi_k`` (5), ``phi_k`` the sin/cos of the selected rotation
 harmonics scaled by ``alpha_i = 1/m_i`` (Remark 2); the update (6) is ``theta += mu psi_k ebar_k``
 with the filtered regressor ``psi = R_bar[phi]`` (7)-(9) and the auxiliary error (10)
@@ -119,35 +122,45 @@ def filtered_regressor_table(harmonics: np.ndarray, sectors: int, response: np.n
     return table
 
 
-def process_sensitivity_system(model: Any) -> control.StateSpace:
-    """``R = G/(1 + C_F G)`` (7) as a discrete state space: the fitted path of a drive model file, or
-    the closed loop of a model's plant and controller."""
-    if hasattr(model, "r_model"):
-        return model.r_model.state_space()
+def process_sensitivity_system(model: Any, channel: Channel = Channel.DAC) -> control.StateSpace:
+    """The secondary path as a discrete state space: ``R = G/(1 + C_F G)`` (7) on DAC, ``S`` on REF; the
+    fitted path of a drive model file, or (DAC) the closed loop of a model's plant and controller."""
+    if hasattr(model, "fitted"):
+        return model.fitted(channel).state_space()
+    if channel is not Channel.DAC:
+        raise ParameterError("model", "a plant and controller", "a drive model file on Channel.REF")
     return control.feedback(model.plant, model.controller)
 
 
-def harmonic_response(model: Any, harmonics: np.ndarray, sectors: int, fs_hz: float) -> np.ndarray:
-    """``R_bar`` at the harmonics from a DriveModel, a FrequencyResponse, a dict or an array."""
+def harmonic_response(model: Any, harmonics: np.ndarray, sectors: int, fs_hz: float,
+                      channel: Channel = Channel.DAC) -> np.ndarray:
+    """The secondary path at the harmonics (``R_bar`` on DAC, ``S`` on REF) from a drive model file, a
+    DriveModel (DAC), a FrequencyResponse of that channel, a dict or an array."""
     k = np.asarray(harmonics)
-    if hasattr(model, "process_sensitivity"):
+    name = "R" if channel is Channel.DAC else "S"
+    if hasattr(model, "fitted"):
+        r = model.fitted(channel).response(k * fs_hz / sectors)
+    elif hasattr(model, "process_sensitivity") and channel is Channel.DAC:
         r = model.process_sensitivity(k * fs_hz / sectors)
     elif hasattr(model, "harmonics") and hasattr(model, "values") or isinstance(model, dict):
-        if getattr(model, "channel", Channel.DAC) is not Channel.DAC:
-            raise ParameterError("model", "a REF-channel response (S)", "R, measured on Channel.DAC")
+        if getattr(model, "channel", channel) is not channel:
+            raise ParameterError("model", f"a {Channel(model.channel).name}-channel response",
+                                 f"{name}, measured on Channel.{channel.name}")
         pairs = (zip(model.harmonics, model.values, strict=True) if not isinstance(model, dict)
                  else model.items())
         table = {int(h): complex(v) for h, v in pairs}
         missing = [int(h) for h in k if int(h) not in table]
         if missing:
-            raise ParameterError("model", f"no value at harmonics {missing[:5]}", "R at every harmonic")
+            raise ParameterError("model", f"no value at harmonics {missing[:5]}", f"{name} at every harmonic")
         r = np.array([table[int(h)] for h in k])
+    elif hasattr(model, "process_sensitivity"):  # an emulator's model: its R only
+        raise ParameterError("model", type(model).__name__, f"a drive model file on Channel.{channel.name}")
     else:
         r = np.asarray(model, dtype=complex)
         if r.shape != k.shape:
-            raise ParameterError("model", f"array of shape {r.shape}", f"R at the {k.size} harmonics")
+            raise ParameterError("model", f"array of shape {r.shape}", f"{name} at the {k.size} harmonics")
     if not np.all(np.isfinite(r)) or np.any(r == 0):
-        raise ParameterError("model", "zero or non-finite R", "finite, non-zero R at every harmonic")
+        raise ParameterError("model", f"zero or non-finite {name}", f"finite, non-zero {name} at every harmonic")
     return np.asarray(r, dtype=complex)
 
 
@@ -201,7 +214,8 @@ class _Segment:
 
 
 class MfxLmsCompensator(Compensator):
-    """MFX-LMS plug-in adaptive repetitive controller on Channel.DAC (see the module docstring).
+    """MFX-LMS plug-in adaptive repetitive controller, on Channel.DAC as the paper's (or on REF, with S as the
+    secondary path; see the module docstring).
 
     Parameters
     ----------
@@ -249,7 +263,7 @@ class MfxLmsCompensator(Compensator):
     seed
         Seed of the probe sequence.
     noise_shaping
-        Round the injection to ``info.dac_lsb`` with second-order error feedback
+        Round the injection to the channel's step (``info.lsb``) with second-order error feedback
         (default); off, the link rounds it plainly.
     core
         ``"compiled"`` (:mod:`.mfxlms_core`, the default for LMS, NLMS and MFX-LMS) or
@@ -270,9 +284,13 @@ class MfxLmsCompensator(Compensator):
                  id_order: int | None = None, id_forgetting: float = 1.0, id_delta: float = 1e8,
                  id_revolutions: int | None = None, exact_filter: bool | None = None, guard: bool = True,
                  guard_threshold: float = 3.0, seed: int = 0, noise_shaping: bool = True,
-                 core: str | None = None):
+                 core: str | None = None, channel: str | Channel = Channel.DAC):
         super().__init__(info, lookahead)
         big_n = info.sectors
+        try:
+            self.channel = Channel[channel.upper()] if isinstance(channel, str) else Channel(channel)
+        except (KeyError, ValueError):
+            raise ParameterError("channel", channel, "DAC (the paper's plant input) | REF") from None
         self.harmonics = parse_harmonics(harmonics, big_n)
         h = self.harmonics.size
         if algorithm not in ALGORITHMS:
@@ -303,7 +321,7 @@ class MfxLmsCompensator(Compensator):
             raise ParameterError("groups", "needs_identification", "only with identification=True")
 
         self._freq = self.harmonics * info.fs_hz / big_n
-        r_bar = harmonic_response(model, self.harmonics, big_n, info.fs_hz)
+        r_bar = harmonic_response(model, self.harmonics, big_n, info.fs_hz, self.channel)
         self.alpha = np.tile(1.0 / np.abs(r_bar), 2)  # Remark 2
         self._basis = regressor_table(self.harmonics, big_n)
         self._phi = self._basis * self.alpha
@@ -330,6 +348,8 @@ class MfxLmsCompensator(Compensator):
                                        Lms(2 * h, self.mu_ub))
 
         self.identifier: SecondaryPathIdentifier | None = None
+        if identification and self.channel is not Channel.DAC:
+            raise ParameterError("identification", True, "only on Channel.DAC (it identifies R = G / (1 + C G))")
         if identification:
             if not (hasattr(model, "controller") and hasattr(model, "plant")):
                 raise ParameterError("identification", True, "only with a DriveModel (C_F and G_bar)")
@@ -350,13 +370,14 @@ class MfxLmsCompensator(Compensator):
         can_filter = (hasattr(model, "plant") or hasattr(model, "r_model")) and self.identifier is None
         if exact_filter and not can_filter:
             raise ParameterError("exact_filter", True, "only with a DriveModel and no identification")
-        self._r_filter = (BlockStateSpace.of(process_sensitivity_system(model), update_block)
+        self._r_filter = (BlockStateSpace.of(process_sensitivity_system(model, self.channel), update_block)
                           if can_filter and exact_filter is not False else None)
         self._no_filter = (np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1, 1)), np.zeros((1, 1)), np.zeros(1))
         self._guard = PhaseGuard(h, guard_threshold) if guard else None
         self._rng = np.random.default_rng(seed)
         self._probe_bit = 1.0
-        self._limit = np.floor(info.full_scale(Channel.DAC) / info.dac_lsb) * info.dac_lsb
+        self._lsb = info.lsb(self.channel)
+        self._limit = np.floor(info.full_scale(self.channel) / self._lsb) * self._lsb
         self.noise_shaping = bool(noise_shaping)
         self._reset_runtime()
 
@@ -539,7 +560,7 @@ class MfxLmsCompensator(Compensator):
 
     def _core_params(self) -> np.ndarray:
         """``mfxlms_core.MU_UB`` ...: the step-size law's constants, the bound, the DAC step and limit."""
-        return np.array([self.mu_ub, self.rho, self.v_d, self.step_scale, self.step_bound, self.info.dac_lsb,
+        return np.array([self.mu_ub, self.rho, self.v_d, self.step_scale, self.step_bound, self._lsb,
                          self._limit])
 
     def _step(self, k: int, e: np.ndarray) -> np.ndarray:
@@ -653,7 +674,7 @@ class MfxLmsCompensator(Compensator):
         u += probe
         limit = self._limit
         if self.noise_shaping and n:
-            u, self._shaping = noise_shaped_quantise(u, self.info.dac_lsb, self._shaping)
+            u, self._shaping = noise_shaped_quantise(u, self._lsb, self._shaping)
         if np.abs(u).max(initial=0.0) > limit:
             self.clipped += int(np.count_nonzero(np.abs(u) > limit))
             u = np.clip(u, -limit, limit)

@@ -95,6 +95,10 @@ class DriveModelFile:
         """The harmonics' measurement of ``channel`` (REF: S, DAC: R)."""
         return self.s_measured if Channel(channel) is Channel.REF else self.r_measured
 
+    def fitted(self, channel: Channel) -> RationalModel:
+        """The fitted path of ``channel`` (REF: S, DAC: R)."""
+        return self.s_model if Channel(channel) is Channel.REF else self.r_model
+
     def summary(self) -> dict[str, Any]:
         """Scalars for telemetry and replies (percent of track)."""
         return {"drive": self.info.preset, "source": self.source, "version": self.version,
