@@ -253,10 +253,13 @@ class Commissioning:
         if step is not self.step or None in (was, start) or start == was:
             return None
         self._redone += 1
-        need, left = self.step.end - start, self.budget.seconds * self.info.fs_hz - self.samples
+        # the schedule again, and the wait for its first boundary, within 90 % of the time left (as a sized
+        # stage is planned: the transitions take drive time too)
+        need = self.step.end - start + getattr(self.step, "period", self.info.sectors) + self.lookahead
+        left = self.budget.seconds * self.info.fs_hz - self.samples
         if self._redone > REDO:
             return f"{self.stage}: restarted by link faults, {self._redone - 1} measurements run again before"
-        if need > left:
+        if need > 0.9 * left:
             return (f"{self.stage}: restarted by a link fault at {self.samples / self.info.fs_hz:.1f} s of drive time; "
                     f"it needs {need / self.info.fs_hz:.1f} s, {left / self.info.fs_hz:.1f} s are left")
         return None
