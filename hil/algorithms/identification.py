@@ -69,8 +69,12 @@ def multisine(sectors: int, harmonics: Any, amplitude: float, seed: int | tuple[
         phases = np.random.default_rng(seed).uniform(-np.pi, np.pi, h.size)
     # at Nyquist only the cosine survives: phase 0 keeps that line at full amplitude
     phases = np.where(2 * h == sectors, 0.0, phases)
-    t = np.arange(sectors)
-    x = (a * np.cos(2 * np.pi * np.outer(t, h) / sectors + phases)).sum(axis=1)
+    # sum_k a_k cos(2 pi k t / N + phi_k) by one inverse FFT (irfft weighs a line by 2/N, Nyquist by 1/N): the
+    # sum over an N x K table of cosines blocked the service's loop for seconds at a 4N-period grid of 750
+    # lines (untuned-b), long enough for the link's no-PES timeout
+    spectrum = np.zeros(sectors // 2 + 1, dtype=complex)
+    spectrum[h] = a * np.exp(1j * phases) * np.where(2 * h == sectors, sectors, sectors / 2)
+    x = np.fft.irfft(spectrum, sectors)
     return amplitude * x / np.max(np.abs(x))
 
 
