@@ -165,8 +165,8 @@ def line_need(prior: FrequencyResponse, harmonics: np.ndarray, line_error: float
     averaging follow it (ours: the plan's passes had shared their power equally over lines the first had
     measured well and lines it had left far above the line error).
     """
-    at = np.searchsorted(prior.harmonics, harmonics)
-    if not np.array_equal(prior.harmonics[np.minimum(at, prior.harmonics.size - 1)], harmonics):
+    at = prior.positions(harmonics)
+    if at is None:
         raise ParameterError("harmonics", harmonics, f"a subset of the prior's {prior.harmonics.tolist()}")
     s = np.where(prior.estimated[at], prior.relative_uncertainty[at] / n_sigma, np.inf)
     return np.clip(1 - (line_error / np.maximum(s, 1e-300)) ** 2, NEED_FLOOR, 1.0)
@@ -479,7 +479,7 @@ class Commissioning:
         # their cross term with one sign and the -x blocks with the other, so the worse sign is checked
         # (ours: perez2008's few sectors left a cross term that took its windows 21 % past the target)
         rro = np.tile(self.baseline.rro - self.baseline.rro.mean(), period // self.info.sectors)
-        chosen, best = 0.0, (np.inf, 0.0)
+        chosen, sent, best = 0.0, None, (np.inf, 0.0, None)
         for _ in range(8):
             step = measurement(scale)
             kept = excited(np.fft.rfft(step.excitation, axis=1)[:, harmonics], step.excitation).all(axis=0)
@@ -490,24 +490,24 @@ class Commissioning:
             sigma = float(np.sqrt(np.var(pes, axis=1) + 2 * cross).max())
             over = max(sigma / target, float(np.max(np.abs(pes))) / room)
             if over > 1.0:
-                best = min(best, (over, scale))
+                best = min(best, (over, scale, step.excitation), key=lambda b: b[0])
                 scale /= 1.1 * over
                 continue
-            chosen = max(chosen, scale)
+            if scale > chosen:
+                chosen, sent = scale, step.excitation
             if over >= 0.9 or scale >= 1.0:
                 break
             scale = min(1.0, scale / (1.02 * over))
         if not chosen:
             # a drive whose one LSB already moves the PES a lot: the rounding, not the amplitude, sets the
             # excitation's PES; the smallest one is taken while it stays within the budget's limit
-            over, chosen = best
+            over, chosen, sent = best
             if not (chosen and over * target <= self._target_sigma(LIMIT_FRACTION)):
                 raise CommissioningError(f"no {channel.name} excitation fits the budget (the smallest one the "
                                          f"wire's resolution allows is predicted {over:.2f} x the design target)")
         # amplitude traded for time: periods needed for line_error at every line, from the baseline's noise;
         # the averaging is counted on the lower bound of each line (where the estimate is unsure, the drive
         # may answer less than it says), at least a quarter of the estimate, and on the weakest excitation
-        sent = measurement(chosen).excitation
         signal = np.abs(np.fft.rfft(excitation_response(nominal, sent), axis=1))[:, harmonics]
         signal = signal.min(axis=0) * np.maximum(1 - unc, 0.25)
         pairs = int(np.ceil(np.max(need * (noise / (np.sqrt(2) * signal * line_error)) ** 2)))

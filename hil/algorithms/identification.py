@@ -120,8 +120,8 @@ def pooled(base: FrequencyResponse, extra: FrequencyResponse) -> FrequencyRespon
     combine as standard errors do (``1 / sigma^2 = 1 / sigma_1^2 + 1 / sigma_2^2``); a line without
     an estimate (bound :data:`NO_ESTIMATE`) weighs nothing.
     """
-    at = np.searchsorted(base.harmonics, extra.harmonics)
-    if not np.array_equal(base.harmonics[np.minimum(at, base.harmonics.size - 1)], extra.harmonics):
+    at = base.positions(extra.harmonics)
+    if at is None:
         raise ParameterError("extra.harmonics", extra.harmonics, f"a subset of {base.harmonics.tolist()}")
     v1, v2 = base.values[at], extra.values
     s1, s2 = ([np.where(b >= NO_ESTIMATE, np.inf, b * np.maximum(np.abs(v), 1e-300)) for b, v in

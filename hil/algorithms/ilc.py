@@ -361,9 +361,8 @@ class IlcCompensator(Compensator):
         if response.channel is not Channel.REF or response.sectors != self.info.sectors:
             raise ParameterError("response", f"{response.channel.name}, {response.sectors} sectors",
                                  f"a REF (sensitivity) response with {self.info.sectors} sectors")
-        pick = np.searchsorted(response.harmonics, self.harmonics)
-        if np.any(pick >= response.harmonics.size) or np.any(response.harmonics[
-                np.minimum(pick, response.harmonics.size - 1)] != self.harmonics):
+        pick = response.positions(self.harmonics)
+        if pick is None:
             raise ParameterError("response", response.harmonics.tolist(),
                                  f"a response covering the learned harmonics {self.harmonics.tolist()}")
         sub = FrequencyResponse(self.harmonics, response.values[pick], response.sectors, response.fs_hz,

@@ -91,6 +91,14 @@ class FrequencyResponse:
         """The lines with an estimate (a measurement leaves a line it could not excite at zero)."""
         return self.values != 0
 
+    def positions(self, harmonics: np.ndarray) -> np.ndarray | None:
+        """Where each of ``harmonics`` sits in :attr:`harmonics`; ``None`` unless all of them are there."""
+        at = np.searchsorted(self.harmonics, harmonics)
+        inside = at < self.harmonics.size
+        if not (inside.all() and np.array_equal(self.harmonics[at], harmonics)):
+            return None
+        return at
+
     def lines(self, keep: np.ndarray) -> FrequencyResponse:
         """The same response at the lines ``keep`` (a boolean mask) only."""
         return FrequencyResponse(self.harmonics[keep], self.values[keep], self.sectors, self.fs_hz, self.channel,
