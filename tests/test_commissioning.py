@@ -11,7 +11,7 @@ from firmware_sim.drive import EmulatedDrive, drive_info
 from firmware_sim.model import DriveModel
 from firmware_sim.preset import load_preset
 from hil.algorithms import registry
-from hil.algorithms.commissioning import Budget, Commissioning
+from hil.algorithms.commissioning import Budget, Commissioning, CommissioningError
 from hil.algorithms.mfxlms import HarmonicGroup, MfxLmsCompensator
 from hil.core import Channel, ParameterError
 from hil.model.drive_model import DriveModelFile, ModelFileError
@@ -135,6 +135,8 @@ def _run_plan(plan: Commissioning, respond, revolutions: int) -> None:
         if why:
             plan.abort(why)
         plan.advance()
+        if plan.fitting:
+            plan.fit()
 
 
 def test_commissioning_refuses_a_drive_whose_pes_is_pure_noise():
@@ -185,10 +187,32 @@ def drive_plan(preset: str, until: str, seed: int = 1,
             break
         take(plan.step.process(k, pes))
         k += n
-        if plan.advance() and not plan.finished:
-            take(plan.step.prime(k))
+        if plan.advance():
+            if plan.fitting:
+                if until == "fit":
+                    break
+                plan.fit()
+            if not plan.finished:
+                take(plan.step.prime(k))
             steps.append((plan.stage, float(np.max(np.abs(getattr(plan.step, "excitation", np.zeros(1)))))))
     return plan, steps
+
+
+def test_the_model_is_fitted_by_its_own_call_and_the_wait_for_it_costs_no_budget():
+    # the fit takes seconds of CPU on a drive of many sectors (10 s on untuned-b): the runtime calls fit()
+    # off its loop and keeps serving the drive, whose revolutions meanwhile are not commissioning's
+    plan, steps = drive_plan("graham2006", "fit")
+    assert plan.fitting and not plan.finished and not plan.advance(), (plan.error, steps)
+    with pytest.raises(CommissioningError, match="not finished"):
+        plan.result()
+    samples = plan.samples
+    n = plan.info.sectors
+    assert plan.revolution(np.full(n, 0.9)) is None and plan.samples == samples  # |PES| past the budget: not its
+    plan.fit()
+    model = plan.result()
+    assert not plan.fitting and model.commissioning["seconds"] == samples / plan.info.fs_hz
+    with pytest.raises(CommissioningError, match="nothing to fit"):
+        plan.fit()
 
 
 @pytest.mark.parametrize("start_revolution", [0, 7])

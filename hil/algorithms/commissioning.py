@@ -7,7 +7,9 @@ the revolution-to-revolution spread, non-synchronous lines), then measures ``R``
 (:func:`hil.model.rational.fit_path`). Every excitation is sized to the PES budget from what the drive
 answered to a smaller one; amplitude is traded for averaging time (``docs/commissioning.md``). The plan
 is a pure object: the runtime runs :attr:`Commissioning.step` (one compensator on one channel) until it
-is ``done`` and calls :meth:`Commissioning.advance`, re-engaging when the channel changes.
+is ``done`` and calls :meth:`Commissioning.advance`, re-engaging when the channel changes. Once every
+measurement is in, the plan is :attr:`~Commissioning.fitting` and :meth:`Commissioning.fit` builds the
+model: seconds of CPU on a drive of many sectors, so a runtime calls it off its loop.
 """
 
 from __future__ import annotations
@@ -215,6 +217,20 @@ class Commissioning:
     def finished(self) -> bool:
         return self._result is not None or self.error is not None
 
+    @property
+    def fitting(self) -> bool:
+        """Every measurement is in: :meth:`fit` builds the model (the drive waits at zero injection)."""
+        return self.stage == "fit" and not self.finished
+
+    def fit(self) -> None:
+        """Fit the paths and build the model file (:meth:`result`), or say why it is not trusted."""
+        if not self.fitting:
+            raise CommissioningError(f"nothing to fit (at {self.stage})")
+        try:
+            self._result = self._build()
+        except (CommissioningError, IdentificationError, ParameterError) as exc:
+            self.error = f"fit: {exc}"
+
     def revolution(self, pes: np.ndarray) -> str | None:
         """Account for one whole revolution of PES; returns why the budget is broken (then abort), else None.
 
@@ -223,6 +239,8 @@ class Commissioning:
         about the baseline's even with nothing injected (perez2008, 78 sectors: 0.56-1.47 x).
         ``|PES|`` is checked on every sample.
         """
+        if self.stage == "fit":  # measured: the model is fitted while the drive waits at zero injection
+            return None
         self.samples += pes.size
         restarted = self._restarted()
         if restarted:
@@ -269,7 +287,7 @@ class Commissioning:
 
     def advance(self) -> bool:
         """Take a finished step and plan the next; True when :attr:`step` changed."""
-        if self.finished or not getattr(self.step, "done", False):
+        if self.finished or self.fitting or not getattr(self.step, "done", False):
             return False
         try:
             self._advance()
@@ -356,7 +374,7 @@ class Commissioning:
         if rest:
             self._next_probe(rest[0])
         else:
-            self._result = self._build()
+            self.stage = "fit"
 
     def _start_sized(self, channel: Channel, estimate: FrequencyResponse, phase: str,
                      harmonics: np.ndarray | None = None, prior: FrequencyResponse | None = None) -> None:

@@ -211,7 +211,7 @@ def bench_commission(preset: str = "graham2006", seed: int = 1, plant_index: int
         model, error, seen = commission_over(url, params, progress=lambda m: _progress(f"{preset}: {m}"))
     history = seen["history"]
     wall = time.perf_counter() - t0
-    observed = {"revolutions": len(history),
+    observed = {"revolutions": len(history), "link_faults": seen["link_faults"],
                 "pes_3sigma_max_pct": _r(max((h["pes_3sigma_pct"] for h in history), default=float("nan")))}
     base = seen["baseline"]
     if model is None:

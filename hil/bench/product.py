@@ -33,8 +33,8 @@ def commission_over(url: str, params: dict[str, Any] | None = None,
     """Commission the drive at ``url`` through a :class:`~hil.runtime.service.Service`.
 
     Returns the model (None if refused), the refusal, and what was seen: the plan (``plan``), its
-    baseline capture (``baseline``), the stages' progress (``stages``) and the service's per-revolution
-    history while commissioning (``history``).
+    baseline capture (``baseline``), the stages' progress (``stages``), the service's per-revolution
+    history while commissioning (``history``) and its link faults' alarms (``link_faults``).
     """
     from hil.runtime.service import running_service
 
@@ -57,6 +57,7 @@ def commission_over(url: str, params: dict[str, Any] | None = None,
         except CommissioningError as exc:
             model, error = None, str(exc)
         seen["history"] = [h for h in svc.history if h.get("state") == "commissioning"]
+        seen["link_faults"] = [f["alarm"] for f in svc.faults]
     return model, error, seen
 
 

@@ -108,6 +108,7 @@ class Service:
         #: the drive model the methods are designed from (commissioned, loaded from the state directory or given)
         self.model: DriveModelFile | None = None
         self.commissioning: Commissioning | None = None  # the plan while commissioning runs
+        self._fit: tuple[Commissioning, Future] | None = None  # a plan's model being fitted on the design thread
         self.engage(ZeroInjection(self.info, self.loop.lookahead, Channel.DAC), ramp_in=False)
         self._publish_state()
         self.use_model(model if model is not None else self._stored_model())
@@ -185,12 +186,16 @@ class Service:
         self.ramp_to(Transition(comp, self._running_state(comp), method))
 
     def _design(self, method: str, params: dict) -> Future:
-        """:func:`registry.build` on the design thread: a design may take seconds (ARC's margins on the fitted
-        model and its uncertainty corners: 2 s here) and the link must be served meanwhile, or the drive's
-        watchdog trips (1 s)."""
+        """:func:`registry.build` on the design thread (:meth:`_off_loop`)."""
+        return self._off_loop(registry.build, method, self.info, self.loop.lookahead, params, self.model)
+
+    def _off_loop(self, fn: Callable, *args: Any) -> Future:
+        """``fn(*args)`` on the design thread: a design or a fit may take seconds (ARC's margins on the fitted
+        model and its uncertainty corners: 2 s here; commissioning's fit of a 500-sector drive: 10 s) and the
+        link must be served meanwhile, or the drive's watchdog trips (1 s)."""
         if self._designer is None:
             self._designer = ThreadPoolExecutor(1, thread_name_prefix="hil-design")
-        return self._designer.submit(registry.build, method, self.info, self.loop.lookahead, params, self.model)
+        return self._designer.submit(fn, *args)
 
     def commission(self, params: dict[str, Any] | None = None,
                    progress: Callable[[dict], None] | None = None) -> DriveModelFile:
@@ -214,7 +219,17 @@ class Service:
     def _commission(self) -> None:
         """Drive the commissioning plan: the next step once one is done; the model (or the fault) at the end."""
         plan = self.commissioning
-        if plan is None or self.transition is not None or not plan.advance():
+        if plan is None or self.transition is not None:
+            return
+        fit = self._fit if self._fit is not None and self._fit[0] is plan else None  # not a stopped plan's
+        if plan.fitting:  # every measurement is in: the model is fitted off the loop, the drive waits at zero
+            if fit is None:
+                self._fit = (plan, self._off_loop(plan.fit))
+            return
+        if fit is not None:  # fitted
+            self._fit = None
+            fit[1].result()  # fit() keeps its own errors: anything raised here is a bug
+        elif not plan.advance() or plan.fitting:
             return
         if not plan.finished:
             self.ramp_to(Transition(plan.step, "commissioning", "commission"))
