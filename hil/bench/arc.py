@@ -208,7 +208,10 @@ def bench_arc(preset: str = "perez2008", seconds: float = 10.0, lookahead: int =
         out = lockstep_run(preset, keep, revs, lookahead, seed=s, extra=extra)
         return out, kept["comp"], time.perf_counter() - t0
 
-    base, _, _ = run(lambda i, la: ZeroInjection(i, la))
+    base, zero, _ = run(lambda i, la: ZeroInjection(i, la))
+    if zero.lookahead != lookahead:  # the link's look-ahead is a whole number of batches
+        _progress(f"look-ahead {lookahead} asked, {zero.lookahead} run (whole batches of the link)")
+        lookahead = zero.lookahead
     floor_drive = EmulatedDrive(p, seed=seed, repeatable=False, periodic=False)
     floor = floor_drive.run(revs * n).reshape(-1, n)
     result = {"method": "arc", "preset": preset, "model": model, "lookahead_samples": lookahead,
