@@ -202,9 +202,7 @@ class DriveNode:
             inj = np.concatenate([self._injection_for(k + i * b, due) for i in range(count)])
             pes = d.run(b * count, e.channel, inj)
         counts, _ = codec.quantise(pes, d.info.pes_lsb_track)
-        for i in range(count):
-            self.outbox.append(codec.encode(codec.PesBatch(seq=(k // b + i) % codec.SEQ_MODULO,
-                                                           counts=counts[i * b:(i + 1) * b]), fd=self.fd))
+        self.outbox += codec.pes_frames((k // b) % codec.SEQ_MODULO, counts, self.fd)
         if (k + b * count) % n == 0:
             self.outbox.append(codec.encode(self.status()))
             d.counters.flags.clear()

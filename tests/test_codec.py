@@ -118,21 +118,33 @@ def test_fast_batch_path_matches_cantools(name):
         assert decode(message.frame_id, reference).counts.dtype == np.int16
 
 
-@pytest.mark.parametrize("name", [n for n in BATCH_MESSAGES if n.startswith("INJ")])
-def test_injection_frames_are_encode_of_each_batch_across_the_counter_wrap(name):
+@pytest.mark.parametrize("name", BATCH_MESSAGES)
+def test_batch_frames_are_encode_of_each_batch_across_the_counter_wrap(name):
     message = codec.database().get_message_by_name(name)
     batch, fd = len(message.signals) - 1, message.is_fd
-    channel = Channel.DAC if "DAC" in name else Channel.REF
+    if name.startswith("PES"):
+        def frames(seq, counts):
+            return codec.pes_frames(seq, counts, fd)
+
+        def one(seq, counts):
+            return PesBatch(seq, counts)
+    else:
+        channel = Channel.DAC if "DAC" in name else Channel.REF
+
+        def frames(seq, counts):
+            return codec.injection_frames(channel, seq, counts, fd)
+
+        def one(seq, counts):
+            return InjectionBatch(channel, seq, counts)
     counts = np.random.default_rng(3).integers(-2047, 2048, size=20 * batch).astype(np.int16)
-    frames = codec.injection_frames(channel, 13, counts, fd)  # counters 13, 14, 15, 0, 1, ...
-    assert frames == [encode(InjectionBatch(channel, (13 + i) % 16, counts[i * batch:(i + 1) * batch]), fd)
-                      for i in range(20)]
+    assert frames(13, counts) == [encode(one((13 + i) % 16, counts[i * batch:(i + 1) * batch]), fd)
+                                  for i in range(20)]  # counters 13, 14, 15, 0, 1, ...
     with pytest.raises(ParameterError, match="counts"):
-        codec.injection_frames(channel, 0, counts[:-1], fd)  # not a whole number of batches
+        frames(0, counts[:-1])  # not a whole number of batches
     with pytest.raises(ParameterError, match="counts"):
-        codec.injection_frames(channel, 0, np.full(batch, -2048, np.int16), fd)  # the reserved count
+        frames(0, np.full(batch, -2048, np.int16))  # the reserved count
     with pytest.raises(ParameterError, match="seq"):
-        codec.injection_frames(channel, 16, counts, fd)
+        frames(16, counts)
 
 
 def test_decoded_fields_and_types():

@@ -428,7 +428,15 @@ def injection_frames(channel: Channel, seq: int, counts: np.ndarray, fd: bool = 
     stream = _STREAM.get(channel)
     if stream is None:
         raise ParameterError("InjectionBatch.channel", channel, "Channel.DAC or Channel.REF")
-    lay = _LAYOUT[bool(fd), stream]
+    return _batch_frames(_LAYOUT[bool(fd), stream], seq, counts)
+
+
+def pes_frames(seq: int, counts: np.ndarray, fd: bool = False) -> list[tuple[int, bytes]]:
+    """Consecutive PES batches, as :func:`injection_frames` (the drive's side)."""
+    return _batch_frames(_LAYOUT[bool(fd), "PES"], seq, counts)
+
+
+def _batch_frames(lay: _BatchLayout, seq: int, counts: np.ndarray) -> list[tuple[int, bytes]]:
     b = lay.batch
     values = lay.check(seq, counts, len(counts) // b)
     return [(lay.frame_id, lay.pack((seq + i) % SEQ_MODULO, values[i * b:(i + 1) * b]))
