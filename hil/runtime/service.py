@@ -225,6 +225,8 @@ class Service:
         if plan.fitting:  # every measurement is in: the model is fitted off the loop, the drive waits at zero
             if fit is None:
                 self._fit = (plan, self._off_loop(plan.fit))
+                # the last measurement out (a link fault's recovery would run it again, unwatched)
+                self.ramp_to(Transition(None, "commissioning", "commission"))
             return
         if fit is not None:  # fitted
             self._fit = None
