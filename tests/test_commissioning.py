@@ -194,7 +194,7 @@ def drive_plan(preset: str, until: str, seed: int = 1,
                 plan.fit()
             if not plan.finished:
                 take(plan.step.prime(k))
-            steps.append((plan.stage, float(np.max(np.abs(getattr(plan.step, "excitation", np.zeros(1)))))))
+                steps.append((plan.stage, float(np.max(np.abs(getattr(plan.step, "excitation", np.zeros(1)))))))
     return plan, steps
 
 

@@ -201,3 +201,20 @@ def test_a_stalled_subscriber_never_holds_the_loop(service):
     # a loop waiting on the subscriber would wait out its callback (120 s); 1 s is generous for host stalls
     assert worst < 1.0
     assert len(svc.history) >= 290  # and every revolution was published (zenoh drops for the slow one)
+
+
+def test_commissioning_refuses_start_and_a_fit_that_fails_unexpectedly_faults_the_service(monkeypatch):
+    # the fit runs on its own thread: what it raises beyond the refusals it expects (here a KeyError: the
+    # plan sent to its fit straight after the baseline, nothing measured) must end commissioning in a fault,
+    # not leave the service waiting for a plan that cannot finish
+    from hil.algorithms.commissioning import Commissioning
+
+    monkeypatch.setattr(Commissioning, "_next_probe", lambda self, channel, *a: setattr(self, "stage", "fit"))
+    with drive_process("graham2006", "lockstep", seed=1) as (_, url), running_service(url) as svc:
+        assert svc.request("commission", {})["ok"]
+        reply = svc.request("start", {"method": "ilc"})
+        assert not reply["ok"] and "while commissioning" in reply["error"]["message"], reply
+        svc.run(seconds=120, until=lambda s: s.commissioning is None and s.transition is None)
+        assert svc.state == "fault" and "fit failed: KeyError" in (svc.status.alarm or ""), svc.status.alarm
+        assert svc.model is None
+        assert svc.request("commission", {})["ok"]  # a fault allows another commissioning

@@ -5,6 +5,9 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from firmware_sim.drive import drive_info
+from firmware_sim.preset import load_preset
+from hil.algorithms.commissioning import Commissioning
 from hil.algorithms.stats import three_sigma_pct
 from hil.runtime.supervisor import Supervisor
 
@@ -68,7 +71,7 @@ class _LinkService(_Service):
         self.policy = FaultPolicy()
         self.info = SimpleNamespace(sectors=100)
         self.loop = _Loop(counters=SimpleNamespace(drive_status={"drive_late": 0}), compensator=compensator)
-        self.transition, self.ramps, self.alarms = None, [], []
+        self.transition, self.commissioning, self.ramps, self.alarms = None, None, [], []
 
     def ramp_to(self, t) -> None:
         self.ramps.append(t)
@@ -115,3 +118,43 @@ def test_late_injections_of_a_feedforward_method_are_left_to_the_data_quality_fr
     sup = Supervisor(svc)
     _revolutions(sup, svc, [50, 50])
     assert sup.link_state == "up" and svc.ramps == []
+
+
+class _Commissioning(_Service):
+    """A service commissioning with ``plan``: records what a link recovery ramps to."""
+
+    def __init__(self, plan):
+        super().__init__("commissioning")
+        self.status.alarm = None
+        self.transition, self.commissioning, self.ramps = None, plan, []
+        self.loop = SimpleNamespace(compensator=plan.step)
+
+    def set_state(self, state: str, alarm: str | None = None) -> None:
+        self.state, self.status.alarm = state, alarm
+
+    def emit(self, *args) -> None:
+        pass
+
+    def ramp_to(self, t) -> None:
+        self.ramps.append(t)
+
+
+def test_a_link_fault_while_commissioning_runs_its_measurement_again_or_stays_at_zero_while_it_fits():
+    # before, the supervisor resumed only a method: commissioning came back at zero injection with its
+    # measurement never fed again, and stalled until its drive-time budget ran out
+    info = drive_info(load_preset("graham2006"))
+    plan = Commissioning(info, info.sectors)
+    svc = _Commissioning(plan)
+    sup = Supervisor(svc)
+    restarted = []
+    plan.step.restore = restarted.append  # what recovery asks of the step
+    sup.lost("test fault")
+    assert svc.state == "fault"
+    sup.recovered()
+    t = svc.ramps[-1]
+    assert (t.compensator, t.state, t.method) == (plan.step, "commissioning", "commission") and restarted == [{}]
+    svc.state, plan.stage = "commissioning", "fit"  # every measurement in: the model is being fitted
+    sup.lost("test fault")
+    sup.recovered()
+    t = svc.ramps[-1]
+    assert (t.compensator, t.state) == (None, "commissioning") and restarted == [{}]

@@ -67,8 +67,13 @@ class CommandHandler:
             raise ParameterError("method", method, " | ".join(registry.methods()))
         return method, restore, rest
 
+    def _not_commissioning(self, verb: str) -> None:
+        if self.service.commissioning is not None:
+            raise CommandError("state", "not commissioning (stop it first)", f"cannot {verb} while commissioning")
+
     def start(self, params: dict, built: Future | None = None) -> dict:
         svc = self.service
+        self._not_commissioning("start")
         method, restore, params = self.start_params(params)
         design = built or svc._design(method, params)
         with contextlib.suppress(TimeoutError):
@@ -158,6 +163,7 @@ class CommandHandler:
 
     def load(self, params: dict) -> dict:
         svc = self.service
+        self._not_commissioning("load")
         if svc.store is None:
             raise CommandError("load", "a service started with --state-dir", "no state directory configured")
         method, state = svc.store.load(svc.drive_key, svc.info, svc.status.method)

@@ -82,7 +82,7 @@ class Service:
         for method in registry.methods():  # import them now: a first start must not stall the engaged link
             registry.compensator_class(method)
         self.loop_args = {"lookahead": lookahead, "limits": limits, "timeout_s": self.policy.timeout_s}
-        self._designer: ThreadPoolExecutor | None = None  # designs run here, off the loop (_design)
+        self._workers: dict[str, ThreadPoolExecutor] = {}  # off the loop: "design" (methods), "fit" (_off_loop)
         self._designing: list[tuple[Any, Future]] = []  # start commands answered once their design is done
         self._serving = False  # inside run()
         self.loop = CompensatorLoop(link, **self.loop_args)
@@ -187,15 +187,16 @@ class Service:
 
     def _design(self, method: str, params: dict) -> Future:
         """:func:`registry.build` on the design thread (:meth:`_off_loop`)."""
-        return self._off_loop(registry.build, method, self.info, self.loop.lookahead, params, self.model)
+        return self._off_loop("design", registry.build, method, self.info, self.loop.lookahead, params, self.model)
 
-    def _off_loop(self, fn: Callable, *args: Any) -> Future:
-        """``fn(*args)`` on the design thread: a design or a fit may take seconds (ARC's margins on the fitted
+    def _off_loop(self, worker: str, fn: Callable, *args: Any) -> Future:
+        """``fn(*args)`` on the thread ``worker``: a design or a fit may take seconds (ARC's margins on the fitted
         model and its uncertainty corners: 2 s here; commissioning's fit of a 500-sector drive: 10 s) and the
-        link must be served meanwhile, or the drive's watchdog trips (1 s)."""
-        if self._designer is None:
-            self._designer = ThreadPoolExecutor(1, thread_name_prefix="hil-design")
-        return self._designer.submit(fn, *args)
+        link must be served meanwhile, or the drive's watchdog trips (1 s). A fit has its own thread: a design
+        asked for after a stop does not wait for the fit that was abandoned."""
+        if worker not in self._workers:
+            self._workers[worker] = ThreadPoolExecutor(1, thread_name_prefix=f"hil-{worker}")
+        return self._workers[worker].submit(fn, *args)
 
     def commission(self, params: dict[str, Any] | None = None,
                    progress: Callable[[dict], None] | None = None) -> DriveModelFile:
@@ -219,19 +220,25 @@ class Service:
     def _commission(self) -> None:
         """Drive the commissioning plan: the next step once one is done; the model (or the fault) at the end."""
         plan = self.commissioning
-        if plan is None or self.transition is not None:
-            return
-        fit = self._fit if self._fit is not None and self._fit[0] is plan else None  # not a stopped plan's
-        if plan.fitting:  # every measurement is in: the model is fitted off the loop, the drive waits at zero
-            if fit is None:
-                self._fit = (plan, self._off_loop(plan.fit))
-                # the last measurement out (a link fault's recovery would run it again, unwatched)
-                self.ramp_to(Transition(None, "commissioning", "commission"))
-            return
-        if fit is not None:  # fitted
+        if self._fit is not None and self._fit[0] is not plan:  # a stopped plan's
             self._fit = None
-            fit[1].result()  # fit() keeps its own errors: anything raised here is a bug
-        elif not plan.advance() or plan.fitting:
+        if plan is None or self.transition is not None or self.supervisor.link_state != "up":
+            return  # a link fault: the supervisor resumes the plan's step once the link is back
+        if self._fit is not None:  # every measurement is in: the model is fitted off the loop at zero injection
+            fit = self._fit[1]
+            if not fit.done():
+                return
+            self._fit = None
+            failed = "cancelled" if fit.cancelled() else fit.exception()
+            if failed is not None:  # fit() keeps the errors it expects: this one it did not
+                self.commissioning = None
+                self.fault(f"commissioning refused: fit failed: {failed!r}")
+                return
+        elif not plan.advance():
+            return
+        elif plan.fitting:
+            self._fit = (plan, self._off_loop("fit", plan.fit))
+            self.ramp_to(Transition(None, "commissioning", "commission"))  # the last measurement out
             return
         if not plan.finished:
             self.ramp_to(Transition(plan.step, "commissioning", "commission"))
@@ -426,7 +433,7 @@ class Service:
         if self.commands is not None:
             for pending in self.commands.pending():
                 cmd = pending.command
-                if cmd.verb == "start":
+                if cmd.verb == "start" and self.commissioning is None:
                     with contextlib.suppress(ParameterError):  # else refused at once, below
                         method, _, params = CommandHandler.start_params(cmd.params)
                         self._designing.append((pending, self._design(method, params)))
@@ -480,8 +487,8 @@ class Service:
             return
         if self._autosaver is not None:
             self._autosaver.close()
-        if self._designer is not None:
-            self._designer.shutdown(wait=False, cancel_futures=True)
+        for worker in self._workers.values():
+            worker.shutdown(wait=False, cancel_futures=True)
         self._try_save()
         self._closing = True
         try:

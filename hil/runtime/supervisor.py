@@ -149,10 +149,15 @@ class Supervisor:
         svc.set_state("fault", alarm=f"link: {why}")
 
     def _resumable(self) -> tuple[Transition, dict | None]:
-        """A pending transition, else the running compensator (and its snapshot), else the state as it is."""
+        """A pending transition, else commissioning's step (run again: ``{}``; zero while it fits), else the
+        running compensator (and its snapshot), else the state as it is."""
         svc = self.svc
         if svc.transition is not None:
             return svc.transition, None
+        plan = svc.commissioning
+        if plan is not None and svc.state == "commissioning":
+            step = None if plan.fitting else plan.step
+            return Transition(step, "commissioning", "commission"), (None if step is None else {})
         comp = svc.loop.compensator
         if comp is None or isinstance(comp, ZeroInjection) or not (svc.state in RUNNING or svc.state == "holding"):
             return Transition(None, svc.state, svc.status.method), None
