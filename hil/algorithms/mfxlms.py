@@ -31,7 +31,23 @@ from .adaptive_filters import AdaptiveFilter, Lms, Nlms, Rls
 from .base import Compensator, Injection
 from .divergence import GrowthGuard, PhaseGuard
 from .dsp import SHAPING_START, BlockStateSpace, noise_shaped_quantise
-from .mfxlms_core import MAX_BLOCK, emit, phi_block, run_span, sub_block_length, variable_step_size
+from .mfxlms_core import (
+    ACC_N,
+    ADAPTING,
+    CLIPPED,
+    MAX_BLOCK,
+    MU,
+    REV_ACC,
+    SHAPING,
+    V_COUNT,
+    V_H,
+    V_SUM,
+    emit,
+    phi_block,
+    run_span,
+    sub_block_length,
+    variable_step_size,
+)
 from .secondary_path import SecondaryPathIdentifier
 
 if TYPE_CHECKING:
@@ -213,6 +229,17 @@ class _Segment:
         return np.arange(lo - self.start + 1, hi - self.start + 1) / self.values.size
 
 
+def _state_field(index: int, kind: type = float) -> property:
+    """A scalar of the compensator's state array (``mfxlms_core.V_SUM`` ...), as an attribute of type ``kind``."""
+    def get(self: MfxLmsCompensator) -> Any:
+        return kind(self._state[index])
+
+    def put(self: MfxLmsCompensator, value: Any) -> None:
+        self._state[index] = value
+
+    return property(get, put)
+
+
 class MfxLmsCompensator(Compensator):
     """MFX-LMS plug-in adaptive repetitive controller, on Channel.DAC as the paper's (or on REF, with S as the
     secondary path; see the module docstring).
@@ -381,6 +408,24 @@ class MfxLmsCompensator(Compensator):
         self.noise_shaping = bool(noise_shaping)
         self._reset_runtime()
 
+    # -- the scalars the compiled core updates in place (one array, read and written by name here) ----
+    _v_sum = _state_field(V_SUM)
+    _v_count = _state_field(V_COUNT, int)
+    _rev_acc = _state_field(REV_ACC)
+    _acc_n = _state_field(ACC_N, int)
+    v_h = _state_field(V_H)
+    mu = _state_field(MU)
+    adapting = _state_field(ADAPTING, bool)
+    clipped = _state_field(CLIPPED, int)
+
+    @property
+    def _shaping(self) -> tuple[float, ...]:
+        return tuple(self._state[SHAPING:].tolist())
+
+    @_shaping.setter
+    def _shaping(self, value: tuple[float, ...]) -> None:
+        self._state[SHAPING:] = value
+
     # -- set-up helpers ---------------------------------------------------------------------------
 
     def _parse_groups(self, groups: list | None) -> tuple[np.ndarray, np.ndarray]:
@@ -406,6 +451,7 @@ class MfxLmsCompensator(Compensator):
         self._psi = filtered_regressor_table(self.harmonics, self.info.sectors, r_bar, self._basis) * self.alpha
         self._coef = harmonic_coefficients(self.harmonics, self.info.sectors, r_bar, self.alpha, self.lookahead)
         self.step_bound = step_size_bound(self._psi, self.update_block)
+        self._params = None  # _core_params
         self._set_regressor()
 
     def _set_regressor(self) -> None:
@@ -419,6 +465,7 @@ class MfxLmsCompensator(Compensator):
         self._k0: int | None = None
         self._next: int | None = None
         self._revolution = 0
+        self._state = np.zeros(SHAPING + len(SHAPING_START))  # the scalars the compiled core updates in place
         self._segments: deque[_Segment] = deque()
         self._v_buf = np.zeros(self.v_h_revolutions * self.info.sectors)
         self._v_sum, self._v_count = 0.0, 0
@@ -531,13 +578,11 @@ class MfxLmsCompensator(Compensator):
             sizes = self._sub_blocks(k, n - i) if identifying else []
             if sizes:  # drawn in the reference's order
                 probe[i:i + sum(sizes)] = np.concatenate([self._probe(b) for b in sizes])
-            state = self._core_state()
             m = run_span(k, self._k0, pes[i:], self.lookahead, self.update_block, *self._bases, self._coef,
-                         self._mask, self._norm, self.filter.weights, self._theta_emitted,
-                         *self._ring, self._r_filter is not None, *f, self._v_buf, self._e_rev, self._acc_u, state,
+                         self._mask, self._norm, self.filter.weights, self._theta_emitted, *self._ring,
+                         self._r_filter is not None, *f, self._v_buf, self._e_rev, self._acc_u, self._state,
                          self._core_params(), self.frozen, self._any_active, self.algorithm == "mfxlms",
                          self.noise_shaping, probe[i:], aux[i:], values[i:], u_dac[i:])
-            self._set_core_state(state)
             lo = i
             for b in sizes:
                 self.identifier.update(pes[lo:lo + b], u_dac[lo:lo + b])
@@ -547,21 +592,13 @@ class MfxLmsCompensator(Compensator):
                 self._end_of_revolution()
         return aux, values
 
-    def _core_state(self) -> np.ndarray:
-        """The scalars the compiled core updates (``mfxlms_core.V_SUM`` ...), packed."""
-        return np.array([self._v_sum, self._v_count, self._rev_acc, self._acc_n, self.v_h, self.mu, self.adapting,
-                         self.clipped, *self._shaping])
-
-    def _set_core_state(self, state: np.ndarray) -> None:
-        v_sum, v_count, rev_acc, acc_n, v_h, mu, adapting, clipped, *shaping = state.tolist()
-        self._v_sum, self._v_count, self._rev_acc, self._acc_n = v_sum, int(v_count), rev_acc, int(acc_n)
-        self.v_h, self.mu, self.adapting, self.clipped = v_h, mu, bool(adapting), int(clipped)
-        self._shaping = tuple(shaping)
-
     def _core_params(self) -> np.ndarray:
-        """``mfxlms_core.MU_UB`` ...: the step-size law's constants, the bound, the DAC step and limit."""
-        return np.array([self.mu_ub, self.rho, self.v_d, self.step_scale, self.step_bound, self._lsb,
-                         self._limit])
+        """``mfxlms_core.MU_UB`` ...: the step-size law's constants, the bound, the DAC step and limit (made
+        again after the model changes)."""
+        if self._params is None:
+            self._params = np.array([self.mu_ub, self.rho, self.v_d, self.step_scale, self.step_bound, self._lsb,
+                                     self._limit])
+        return self._params
 
     def _step(self, k: int, e: np.ndarray) -> np.ndarray:
         """One sub-block (no revolution boundary inside): auxiliary error, V_h, update."""
@@ -660,10 +697,9 @@ class MfxLmsCompensator(Compensator):
         big_n = self.info.sectors
         probe = self._probe(n) if self.identifying and n else np.zeros(n)
         if self.core == "compiled":
-            u, state = np.empty(n), self._core_state()
+            u = np.empty(n)
             emit(start, n, phi_block(start, n, *self._bases), self._coef, False, self.filter.weights,
-                 self._theta_emitted, probe, self._core_params(), self.noise_shaping, state, *self._ring, u)
-            self._set_core_state(state)
+                 self._theta_emitted, probe, self._core_params(), self.noise_shaping, self._state, *self._ring, u)
             return Injection(self.channel, start, u)
         s = start % big_n
         phi = self._phi[s:s + n] if s + n <= big_n else self._phi[np.arange(start, start + n) % big_n]
