@@ -33,7 +33,7 @@ import numpy as np
 #: longest block of one MFX-LMS update (samples); also the identifier's and the filters' block
 MAX_BLOCK = 40
 
-# indices of the float state vector of run_span (packed from and into the compensator's attributes)
+# indices of the float state vector of run_span (the compensator's state array, which its attributes read and write)
 V_SUM, V_COUNT, REV_ACC, ACC_N, V_H, MU, ADAPTING, CLIPPED, SHAPING = range(9)  # SHAPING: 4 values
 # indices of the parameter vector of run_span
 MU_UB, RHO, V_D, STEP_SCALE, STEP_BOUND, LSB, LIMIT = range(7)

@@ -108,7 +108,7 @@ class Service:
         #: the drive model the methods are designed from (commissioned, loaded from the state directory or given)
         self.model: DriveModelFile | None = None
         self.commissioning: Commissioning | None = None  # the plan while commissioning runs
-        self._fit: tuple[Commissioning, Future] | None = None  # a plan's model being fitted on the design thread
+        self._fit: tuple[Commissioning, Future] | None = None  # a plan and its model being fitted ("fit" thread)
         self.engage(ZeroInjection(self.info, self.loop.lookahead, Channel.DAC), ramp_in=False)
         self._publish_state()
         self.use_model(model if model is not None else self._stored_model())
