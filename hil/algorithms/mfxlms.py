@@ -394,7 +394,7 @@ class MfxLmsCompensator(Compensator):
         self.id_init_revolutions, self.id_probe = int(id_init_revolutions), float(id_probe)
         self.id_revolutions = id_revolutions
         self._identified = self.identifier is None or self.id_init_revolutions == 0
-        can_filter = (hasattr(model, "plant") or hasattr(model, "r_model")) and self.identifier is None
+        can_filter = (hasattr(model, "plant") or hasattr(model, "fitted")) and self.identifier is None
         if exact_filter and not can_filter:
             raise ParameterError("exact_filter", True, "only with a DriveModel and no identification")
         self._r_filter = (BlockStateSpace.of(process_sensitivity_system(model, self.channel), update_block)
@@ -593,8 +593,8 @@ class MfxLmsCompensator(Compensator):
         return aux, values
 
     def _core_params(self) -> np.ndarray:
-        """``mfxlms_core.MU_UB`` ...: the step-size law's constants, the bound, the DAC step and limit (made
-        again after the model changes)."""
+        """``mfxlms_core.MU_UB`` ...: the step-size law's constants, the bound, the channel's step and limit
+        (made again after the model changes)."""
         if self._params is None:
             self._params = np.array([self.mu_ub, self.rho, self.v_d, self.step_scale, self.step_bound, self._lsb,
                                      self._limit])
