@@ -40,12 +40,13 @@ class GrowthGuard:
         self._recent.append(power)
         if len(self._recent) < self._recent.maxlen:
             return None
-        mean = float(np.mean(self._recent))
-        self._means.append(mean)
+        mean = float(sum(self._recent) / len(self._recent))  # plain Python: numpy cost 20 us a revolution here
+        m = self._means
+        m.append(mean)
         self._min = min(self._min, mean)
-        m = np.asarray(self._means)
-        if m.size == self._means.maxlen and np.all(np.diff(m) > 0) and m[-1] > self.factor * self._min:
-            return m[-1] / self._min
+        rising = len(m) == m.maxlen and all(m[i] < m[i + 1] for i in range(len(m) - 1))
+        if rising and mean > self.factor * self._min:
+            return mean / self._min
         return None
 
 
