@@ -189,8 +189,9 @@ class DriveNode:
         """Compute ``count`` batches (within one revolution) and queue their frames."""
         d, b, n = self.drive, self.batch, self.drive.info.sectors
         k = d.sample
-        if k % n == 0:
-            self.outbox.append(codec.encode(codec.DriveSync(sample_index=k, revolution=k // n)))
+        end = k + b * count
+        if (-k) % n < end - k:  # a revolution starts here (where b does not divide n, inside a batch)
+            self.outbox.append(codec.encode(codec.DriveSync(sample_index=k, revolution=-(-k // n))))
         e = self.engaged
         if e is not None and e.ramp_out:
             pes = d.run(b * count, e.channel, np.tile(e.last, count), ramp_down=True)
@@ -203,7 +204,7 @@ class DriveNode:
             pes = d.run(b * count, e.channel, inj)
         counts, _ = codec.quantise(pes, d.info.pes_lsb_track)
         self.outbox += codec.pes_frames((k // b) % codec.SEQ_MODULO, counts, self.fd)
-        if (k + b * count) % n == 0:
+        if end // n > k // n:  # a revolution ended here: once a revolution, aligned or not
             self.outbox.append(codec.encode(self.status()))
             d.counters.flags.clear()
 

@@ -220,3 +220,26 @@ def test_drive_places_injection_batches_by_counter_and_re_anchors(graham, seqs, 
     assert (codec.StatusFlags.REJECTED in node.status().flags) == (rejected > 0)
     if 9 in seqs:  # the corrupted batch's samples are used where they belong
         assert node.inj[2][0][0] == 9 * node.drive.info.dac_lsb
+
+
+@pytest.mark.parametrize("sectors", [120, 123, 153])  # the batch (5) divides 120 only
+def test_sync_and_status_once_a_revolution_whether_or_not_the_batch_divides_the_sectors(graham, sectors):
+    """DRIVE_SYNC before the batch in which each revolution starts (its first sample's index), DRIVE_STATUS
+    after the batch in which each one ends: once a revolution (protocol.md). Before, a drive of 153 sectors
+    sent them only where a batch boundary met a revolution's, every lcm(5, 153) / 153 = 5 revolutions
+    (every 40 with the FD layout's 40-sample batches), and the compensator faulted the link."""
+    from firmware_sim.node import DriveNode
+    from hil.protocol import codec
+
+    node = DriveNode(EmulatedDrive(dataclasses.replace(graham, sectors=sectors), seed=1), _NullPort(), fd=False)
+    b, batches = node.batch, 400
+    for _ in range(batches):
+        node.step(1)
+    frames = [codec.decode(arb, data) for arb, data in node.outbox]
+    syncs = [f for f in frames if isinstance(f, codec.DriveSync)]
+    statuses = [f for f in frames if isinstance(f, codec.DriveStatus)]
+    samples = b * batches
+    assert [s.revolution for s in syncs] == list(range(-(-samples // sectors)))  # revolutions started
+    assert all(s.sample_index % b == 0 and s.sample_index <= s.revolution * sectors < s.sample_index + b
+               for s in syncs)
+    assert len(statuses) == samples // sectors  # revolutions ended

@@ -137,7 +137,7 @@ class EngageAck(_Frame):
 @dataclass(frozen=True)
 class DriveSync(_Frame):
     message: ClassVar[str] = "DRIVE_SYNC"
-    sample_index: int  # sample index of sector 0 of this revolution
+    sample_index: int  # of the next PES batch's first sample: sector 0's, or before it where b does not divide N
     revolution: int
 
 
