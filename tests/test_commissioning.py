@@ -265,6 +265,28 @@ def test_a_measurement_whose_pes_was_lost_is_run_again_then_refused():
     assert plan.finished and "complete revolution pairs" in plan.error and "(2 times)" in plan.error
 
 
+def test_a_baseline_with_a_gap_is_captured_again_not_refused():
+    # PES batches lost (or a link fault) leave samples of the baseline unmeasured: the capture runs again from
+    # the next boundary. Before, its NaN reached the RRO test and commissioning was refused ("non-finite values").
+    info = drive_info(load_preset("graham2006"))
+    n = info.sectors
+    plan = Commissioning(info, n, Budget(baseline_revolutions=16))
+    rng = np.random.default_rng(1)
+    step = plan.step
+    for r in range(17):
+        pes = 0.01 * rng.standard_normal(n)
+        step.process(r * n, pes if r != 5 else pes[:n // 2])  # revolution 5 loses its second half
+        plan.revolution(pes)
+    assert plan.advance() and plan.error is None and plan.stage == "baseline" and plan.step is step
+    assert step.start is None and not step.done  # run again
+    for r in range(17, 34):
+        pes = 0.01 * rng.standard_normal(n)
+        step.process(r * n, pes)
+        plan.revolution(pes)
+    assert plan.advance() and plan.error is None and plan.stage == "probe_dac"
+    assert plan.baseline is not None and np.isfinite(plan.baseline.pes_3sigma)
+
+
 def test_mfxlms_design_keeps_the_cancelling_injection_within_the_drive_limit():
     # untuned-b: flat RRO to N/2 and a small R far above the bandwidth; cancelling every line above the
     # noise would take a DAC injection beyond the drive's limit (clipped, the adaptation wound up: PES

@@ -124,6 +124,10 @@ class BaselineCapture(Compensator):
     def done(self) -> bool:
         return self.start is not None and self._last >= self.start + self.pes.size - 1
 
+    @property
+    def end(self) -> int | None:
+        return None if self.start is None else self.start + self.pes.size
+
     def process(self, first_sample: int, pes: np.ndarray) -> Injection:
         if self.start is None:
             self.start = next_boundary(first_sample, self.info.sectors)
@@ -137,7 +141,9 @@ class BaselineCapture(Compensator):
         return {}
 
     def restore(self, state: dict[str, Any]) -> None:
-        pass
+        """The capture again, from the next boundary it sees (after a link fault, or PES that never came)."""
+        self.pes[:] = np.nan
+        self.start, self._last = None, -1
 
 
 def excitation_response(response: FrequencyResponse, excitation: np.ndarray) -> np.ndarray:
@@ -321,6 +327,9 @@ class Commissioning:
     def _advance(self) -> None:
         step = self.step
         if isinstance(step, BaselineCapture):
+            lost = int(np.count_nonzero(np.isnan(step.pes)))
+            if lost:
+                raise LostPesError(f"{lost} PES samples of the baseline's {step.pes.size} never arrived")
             changed = rro_changed(step.pes)
             if changed is not None:
                 self._baseline_tries += 1
