@@ -287,6 +287,19 @@ def test_a_baseline_with_a_gap_is_captured_again_not_refused():
     assert plan.baseline is not None and np.isfinite(plan.baseline.pes_3sigma)
 
 
+def test_a_baseline_that_leaves_no_room_under_the_pes_budget_is_refused_naming_the_baseline():
+    # a drive whose own PES at zero injection reaches 0.45 track has no room for an excitation under the
+    # default 0.5 track (3/4 of it for the baseline): refused as soon as the baseline is in, saying so
+    info = drive_info(load_preset("graham2006"))
+    n = info.sectors
+    plan = Commissioning(info, n, Budget(baseline_revolutions=16))
+    rro = 0.45 * np.sin(2 * np.pi * np.arange(n) / n)
+    rng = np.random.default_rng(2)
+    _run_plan(plan, lambda r: rro + 1e-3 * rng.standard_normal(n), 40)
+    assert plan.finished and plan.stage == "baseline"
+    assert "baseline alone (zero injection) reaches |PES| 0.45" in plan.error and "0.5 track" in plan.error
+
+
 def test_mfxlms_design_keeps_the_cancelling_injection_within_the_drive_limit():
     # untuned-b: flat RRO to N/2 and a small R far above the bandwidth; cancelling every line above the
     # noise would take a DAC injection beyond the drive's limit (clipped, the adaptation wound up: PES

@@ -3,7 +3,8 @@
     python tools/random_drives.py --count 4 --seed 7 --out /tmp/drives
 
 Sample rates 8-60 kHz, 100-500 sectors, up to 16 modes (resonances placed up to above Nyquist), RRO flat
-or decaying over up to sectors/2 harmonics, 0-2 non-synchronous lines, sensor noise from none to large.
+or decaying over up to sectors/2 harmonics (5-40 % of the track, 3-sigma, before the drive's loop), 0-2
+non-synchronous lines, sensor noise from none to large.
 A draw is kept only when the drive's own loop is stable with at least 3 dB / 25 deg of margin (a drive a
 servo engineer would ship); each kept preset's path is printed on stdout, its margins on stderr. Nothing
 here is tuned to the compensator: the draws are uniform or log-uniform over the ranges above.
@@ -54,6 +55,9 @@ def draw(rng: np.random.Generator, name: str) -> str:
     modes = _modes(rng, fs)
     harmonics = int(rng.integers(max(1, sectors // 8), sectors // 2 + 1))
     decay = 0.0 if rng.random() < 0.3 else rng.uniform(0.3, 1.5)
+    # per-harmonic amplitude for an RRO of 5-40 % of the track (3-sigma) at the drive's output, flat or decaying
+    shape = np.arange(1, harmonics + 1) ** -decay
+    amplitude = rng.uniform(0.05, 0.4) / 3 / np.sqrt(np.sum(shape ** 2) / 2)
     sensor = 0.0 if rng.random() < 0.2 else float(np.exp(rng.uniform(np.log(1e-3), np.log(0.03))))
     return "\n".join([
         f'name = "{name}"',
@@ -68,7 +72,7 @@ def draw(rng: np.random.Generator, name: str) -> str:
         "", "[converters]", "pes_range_track = 2.0", "dac_full_scale = 0.5",
         f"dac_bits = {int(rng.choice([14, 16]))}", "ref_range_track = 1.0", "injection_limit = 0.5",
         "", "[disturbances]",
-        f"rro = {{ harmonics = [1, {harmonics}], amplitude_track = {rng.uniform(0.01, 0.06):.4f}, "
+        f"rro = {{ harmonics = [1, {harmonics}], amplitude_track = {amplitude:.4g}, "
         f"decay = {decay:.3f}, spread = 0.3, seed = {int(rng.integers(1, 10000))} }}",
         "periodic = [", *_lines(rng, fs, spin), "]",
         f"force_noise = {rng.uniform(5e-5, 1e-4):.3e}", f"force_noise_hz = {rng.uniform(1500, 2500):.0f}",
@@ -100,7 +104,7 @@ def main() -> int:
         if not ok:
             continue
         kept += 1
-        print(f"{path}: {gm:.2f} dB, {pm:.1f} deg ({tries} draws)", file=sys.stderr)
+        print(f"{path}: {gm:.2f} dB, {pm:.1f} deg (draw {tries})", file=sys.stderr)
         print(path)
     return 0
 

@@ -48,6 +48,8 @@ MAX_FIT_ERROR = 0.15
 MAX_UNCERTAINTY = 0.3
 #: amplitude growth per probe while the response is too small to size the excitation
 PROBE_GROWTH = 8.0
+#: share of the |PES| budget the baseline may take (the rest is the excitations' room)
+BASELINE_ROOM = 0.75
 #: an excitation is sized to take the PES 3-sigma this fraction of the way to the budget's (design target),
 #: never beyond LIMIT_FRACTION (room for the NRRO's spread from one budget window to the next)
 TARGET_FRACTION = 0.3
@@ -340,6 +342,11 @@ class Commissioning:
                 return
             self.baseline = baseline_statistics(step.pes)
             self._baseline_pes = step.pes
+            peak = float(np.max(np.abs(step.pes)))
+            if peak >= BASELINE_ROOM * self.budget.pes_abs_max_track:
+                raise CommissioningError(f"the baseline alone (zero injection) reaches |PES| {peak:.3f} track: no room "
+                                         f"to excite under the budget's {self.budget.pes_abs_max_track:g} track (a "
+                                         f"baseline may take {BASELINE_ROOM:.0%} of it)")
             self._next_probe(self._order[0])
             return
         channel = step.channel
@@ -486,10 +493,7 @@ class Commissioning:
                                        revolutions=2, settle=1, lines=lines, period=period)
         pes = excitation_response(estimate, probe.excitation)
         sigma, peak = float(np.std(pes)), float(np.max(np.abs(pes)))
-        room = 0.75 * self.budget.pes_abs_max_track - float(np.max(np.abs(self._baseline_pes)))
-        if room <= 0:
-            raise CommissioningError(f"the baseline alone reaches |PES| {np.max(np.abs(self._baseline_pes)):.3f} "
-                                     f"track: no room under the budget's {self.budget.pes_abs_max_track:g} track")
+        room = BASELINE_ROOM * self.budget.pes_abs_max_track - float(np.max(np.abs(self._baseline_pes)))  # > 0
         target = self._target_sigma(SIZED_FRACTION)
         excitations, settle = 4, 1
 

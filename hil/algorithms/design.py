@@ -19,6 +19,10 @@ from hil.model.drive_model import DriveModelFile
 from .margins import uncertainty_corners
 from .spectrum import Baseline, line_scale, periods_from_hz, periods_from_lines, rro_harmonics
 
+#: the ILC stops learning once the residual RRO's variance is this fraction of the floor's (2.5 % on the PES
+#: 3-sigma); the rule of "twice the average's noise" it replaces stopped at 3 / M of it (M = 8: 17 %), and on a
+#: drive whose RRO was within that never learned at all (a random drive: 1.122 x the floor, 0 % better)
+RESIDUAL = 0.05
 #: V^d at this fraction of the commissioned floor's power (MFX-LMS)
 DESIRED = 0.95
 #: relative model error above which an MFX-LMS harmonic adapts at a reduced step (0.3 took shahsavari2014's
@@ -33,9 +37,15 @@ RESONANCE_SHIFT_PCT = 2.0
 
 
 def design_ilc(model: DriveModelFile, info: DriveInfo, lookahead: int, revolutions: int = 8) -> dict[str, Any]:
-    """``IlcCompensator`` arguments from the measured ``S`` and the floor."""
-    return {"response": model.s_measured, "revolutions": revolutions,
-            "target_3sigma": 2 * model.floor_3sigma / np.sqrt(revolutions)}
+    """``IlcCompensator`` arguments from the measured ``S`` and the floor.
+
+    The stop rule: an ``M``-revolution average of PES whose residual RRO has variance ``r^2`` and whose
+    floor is ``f`` (3-sigma) has 3-sigma ``sqrt(r^2 + f^2 / M)``; learning stops where ``r^2`` is
+    ``RESIDUAL f^2`` and starts again at four times that (``docs/ilc.md``).
+    """
+    f, m = model.floor_3sigma, revolutions
+    return {"response": model.s_measured, "revolutions": m, "target_3sigma": f * np.sqrt(1 / m + RESIDUAL),
+            "restart_3sigma": f * np.sqrt(1 / m + 4 * RESIDUAL)}
 
 
 def path_uncertainty(model: DriveModelFile, harmonics: np.ndarray, channel: Channel = Channel.DAC) -> np.ndarray:
