@@ -488,6 +488,35 @@ def test_phase_guard_trips_on_a_reversed_model_and_not_on_a_right_one(harmonics)
     assert first_trip(-1.0) is None  # e = -R_bar u: the prediction holds
 
 
+def test_phase_guard_judges_only_harmonics_standing_above_their_noise():
+    """PES harmonics that are only noise, correlated from one revolution to the next (AR, 0.3), and an
+    adaptation that follows the last two revolutions' noise: both regressions' changes oppose the prediction
+    (cos ~ -0.9). Without the power test the guard tripped within 3-71 revolutions on each seed; now not in
+    300, while the same with a repeatable part growing 5 % a revolution against the prediction still trips at
+    once. The first is what a converged MFX-LMS on a noise-dominated random drive showed (t of -3.2 after 40
+    revolutions at 1.01 x the floor, the commissioned R within 3 deg)."""
+    from hil.algorithms.divergence import PhaseGuard
+
+    def first_trip(growth, seed):
+        h, rng, a = 20, np.random.default_rng(seed), 0.3
+        guard, r_bar = PhaseGuard(h, 3.0), np.exp(1j * rng.uniform(0, 2 * np.pi, h))
+        u, level = np.zeros(h, complex), 0.0
+        noise = [np.zeros(h, complex)] * 2
+        for rev in range(300):
+            pred = 0.3 * (noise[-1] + noise[-2]) - 0.3 * level * r_bar  # -R_bar dU
+            u = u - pred / r_bar
+            noise.append(a * noise[-1] + np.sqrt(1 - a * a) * (rng.standard_normal(h) + 1j * rng.standard_normal(h)))
+            level = level * growth + (growth > 1)
+            if (bad := guard.update(noise[-1] + level * r_bar, u, r_bar)) is not None:
+                return rev, bad
+        return None
+
+    for seed in (2, 3, 4):
+        assert first_trip(1.0, seed) is None  # at the noise
+        rev, (_, cos) = first_trip(1.05, seed)  # growing against the prediction
+        assert rev <= 4 and cos < -0.5
+
+
 def test_phase_guard_raises_no_false_alarm_on_harmonics_spanning_decades():
     """Pure-noise PES, amplitudes from 1 down to 1e-5 over 190 harmonics: no t-statistic below -3. Window sums
     taken as differences of running totals lost the small windows (t ~ 1e139): all 5 seeds tripped (review)."""

@@ -104,16 +104,23 @@ class PhaseGuard:
     a fault needs both significantly negative. The t-statistics pool the
     harmonics of a window of ``2 pool + 1`` (a model error is smooth in
     frequency), with the noise from the regressions' residuals.
+
+    A window whose PES harmonics stand at their noise has nothing to diverge from: it alarms only where
+    their power ``|E|^2`` exceeds ``excess`` times the noise's, ``|dE|^2 / 2`` (both forgotten as the
+    statistics). Measured without it: on a random drive at 1.01 x its floor (floor 18 %, baseline 23 %,
+    the commissioned R within 3 deg) both t-statistics of one window drifted from -1 to -3.2 over 40
+    revolutions after convergence, and the guard froze a compensator that was not diverging.
     """
 
-    def __init__(self, size: int, threshold: float, forgetting: float = 0.9, pool: int = 4):
-        self.threshold, self.forgetting, self.pool, self.size = threshold, forgetting, pool, size
+    def __init__(self, size: int, threshold: float, forgetting: float = 0.9, pool: int = 4, excess: float = 2.0):
+        self.threshold, self.forgetting, self.pool, self.size, self.excess = threshold, forgetting, pool, size, excess
         self.reset()
 
     def reset(self) -> None:
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
         self._pred: np.ndarray | None = None
         self._stats = np.zeros((2, 4, self.size), dtype=complex)  # s, p, q, n for lags 0 and 1
+        self._power = np.zeros((2, self.size))  # forgotten sums of |E|^2 and of |dE|^2 / 2 (the noise's)
 
     def update(self, e: np.ndarray, u: np.ndarray, r_bar: np.ndarray) -> tuple[int, float] | None:
         """Returns ``(index, cos)`` of a harmonic whose phase mismatch exceeds 90 deg, else None."""
@@ -121,14 +128,21 @@ class PhaseGuard:
         if prev is None:
             return None
         obs, pred = e - prev[0], -r_bar * (u - prev[1])
+        power = self._power
+        power *= self.forgetting
+        power[0] += e.real ** 2 + e.imag ** 2
+        power[1] += 0.5 * (obs.real ** 2 + obs.imag ** 2)
         lagged, self._pred = self._pred, pred
         if lagged is None:
             return None
         t = _phase_t(self._stats, self.forgetting, pred, lagged, obs, self.pool)
         if not t.size:
             return None
+        above_noise = _window_sum(power[0], self.pool) > self.excess * _window_sum(power[1], self.pool)
+        t = np.where(above_noise, t, np.inf)
         i = int(np.argmin(t))
-        if t[i] < -self.threshold:
-            s = self._stats[0, 0, i]
-            return i, float(s.real / max(abs(s), 1e-300))
+        if t[i] < -self.threshold:  # the cos of the window's pooled regression (lag 0)
+            s = self._stats[0, 0]
+            cos = _window_sum(s.real, self.pool)[i] / max(_window_sum(np.abs(s), self.pool)[i], 1e-300)
+            return i, float(cos)
         return None
