@@ -450,3 +450,25 @@ def test_a_step_the_runtime_restarts_is_refused_when_its_time_is_gone():
         assert why is None
     _, why = run_then_restart(plan, k)
     assert why is not None and "restarted by link faults" in why, why
+
+
+def test_arc_auto_design_drops_its_weakest_period_where_the_internal_model_cannot_be_solved(monkeypatch):
+    # untuned-c's detected periods (256, 30, 11 samples) once left eq. (20) unsolved and ARC was refused for
+    # it; the auto design now drops the last (weakest) period and designs again. Periods an operator gives stay.
+    from hil.algorithms import design, registry
+
+    tried = []
+
+    class Design:
+        def __init__(self, info, lookahead, periods=None, plant=None):
+            tried.append(list(periods))
+            if len(periods) > 2:
+                raise ParameterError("periods", periods, "a design with R_o D + kappa_o G- = 1 (residual 0.3)")
+
+    info = drive_info(load_preset("untuned-c"))
+    monkeypatch.setitem(design.DESIGNS, "arc", lambda model, info, lookahead: {"periods": [256, 30, 11]})
+    monkeypatch.setattr(registry, "compensator_class", lambda method: Design)
+    assert isinstance(registry.build("arc", info, 40, {}, model=object()), Design)
+    assert tried == [[256, 30, 11], [256, 30]]
+    with pytest.raises(ParameterError, match="residual"):
+        registry.build("arc", info, 40, {"periods": [256, 30, 11]}, model=object())

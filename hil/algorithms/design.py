@@ -131,4 +131,15 @@ def design_arc(model: DriveModelFile, info: DriveInfo, lookahead: int,
             "margin_models": uncertainty_corners(model)}
 
 
+def fewer_periods(defaults: dict[str, Any], exc: ParameterError) -> dict[str, Any] | None:
+    """ARC's auto design again without its last (weakest) detected period, where the internal model of all of
+    them cannot be solved (eq. 20 left a residual: untuned-c's 256, 30 and 11 samples); None: nothing to drop."""
+    periods = defaults.get("periods", [])
+    if exc.field != "periods" or len(periods) < 2:
+        return None
+    return {**defaults, "periods": periods[:-1]}
+
+
 DESIGNS = {"ilc": design_ilc, "mfxlms": design_mfxlms, "arc": design_arc}
+#: method -> what to design instead when the auto design is refused (the operator's parameters stay)
+FALLBACKS = {"arc": fewer_periods}

@@ -42,7 +42,7 @@ def build(method: str, info: DriveInfo, lookahead: int, params: dict[str, Any],
     Unknown methods or parameters, a missing model, or a design the compensator refuses (e.g. ARC's
     below its margin floor) raise :class:`ParameterError`.
     """
-    from .design import DESIGNS
+    from .design import DESIGNS, FALLBACKS
 
     cls = compensator_class(method)
     allowed = [p for p in inspect.signature(cls).parameters if p not in ("info", "lookahead")]
@@ -62,9 +62,16 @@ def build(method: str, info: DriveInfo, lookahead: int, params: dict[str, Any],
                              "or give one (hil run --model FILE)")
     try:
         defaults = {} if model is None else DESIGNS[method](model, info, lookahead, **design_opts)
-        comp = cls(info, lookahead, **{**defaults, **kwargs})
+        while True:
+            try:
+                return cls(info, lookahead, **{**defaults, **kwargs})
+            except ParameterError as exc:
+                fallback = FALLBACKS.get(method)
+                retry = None if fallback is None or exc.field in given or design_opts else fallback(defaults, exc)
+                if retry is None:
+                    raise
+                defaults = retry
     except ParameterError as exc:  # name the field as the operator spelled it
         raise ParameterError(given.get(exc.field, exc.field), exc.value, exc.allowed) from exc
     except TypeError as exc:
         raise ParameterError("params", params, f"valid arguments of {method} ({exc})") from exc
-    return comp
