@@ -3,7 +3,7 @@
     python tools/random_drives.py --count 4 --seed 7 --out /tmp/drives
 
 Sample rates 8-60 kHz, 100-500 sectors, up to 16 modes (resonances placed up to above Nyquist), RRO flat
-or decaying over up to sectors/2 harmonics (5-40 % of the track, 3-sigma, before the drive's loop), 0-2
+or decaying over up to sectors/2 harmonics (5-25 % of the track, 3-sigma, before the drive's loop), 0-2
 non-synchronous lines, sensor noise from none to large.
 A draw is kept only when the drive's own loop is stable with at least 3 dB / 25 deg of margin (a drive a
 servo engineer would ship); each kept preset's path is printed on stdout, its margins on stderr. Nothing
@@ -55,9 +55,9 @@ def draw(rng: np.random.Generator, name: str) -> str:
     modes = _modes(rng, fs)
     harmonics = int(rng.integers(max(1, sectors // 8), sectors // 2 + 1))
     decay = 0.0 if rng.random() < 0.3 else rng.uniform(0.3, 1.5)
-    # per-harmonic amplitude for an RRO of 5-40 % of the track (3-sigma) at the drive's output, flat or decaying
+    # per-harmonic amplitude for an RRO of 5-25 % of the track (3-sigma) at the drive's output, flat or decaying
     shape = np.arange(1, harmonics + 1) ** -decay
-    amplitude = rng.uniform(0.05, 0.4) / 3 / np.sqrt(np.sum(shape ** 2) / 2)
+    amplitude = rng.uniform(0.05, 0.25) / 3 / np.sqrt(np.sum(shape ** 2) / 2)
     sensor = 0.0 if rng.random() < 0.2 else float(np.exp(rng.uniform(np.log(1e-3), np.log(0.03))))
     return "\n".join([
         f'name = "{name}"',
