@@ -79,8 +79,9 @@ class Loop:
         self.noise, self.rng = noise, np.random.default_rng(seed)
         self.injection = np.zeros(1 << 17)  # by sample - start; zero where nothing was returned
 
-    def run(self, comp, samples: int, d_rev: np.ndarray, blocks=(5, 40, 7), drop=()) -> None:
-        """Advance ``samples``; blocks whose index is in ``drop`` are lost (never processed)."""
+    def run(self, comp, samples: int, d_rev: np.ndarray, blocks=(5, 40, 7), drop=(), extra=None) -> None:
+        """Advance ``samples``; blocks whose index is in ``drop`` are lost (never processed); ``extra(j)`` adds
+        a disturbance that is not repeatable (at samples ``j``) to ``d``."""
         if self.k == self.start:
             self._store(comp.prime(self.k))
         end, i = self.k + samples, 0
@@ -89,6 +90,8 @@ class Loop:
             n = blocks[i % len(blocks)]
             j = np.arange(self.k, self.k + n)
             w = d_rev[j % N] + self.noise * self.rng.standard_normal(n) - self.injection[j - self.start]
+            if extra is not None:
+                w = w + extra(j)
             pes = np.empty(n)
             for q in range(n):
                 pes[q] = c @ self.x + dd * w[q]

@@ -412,3 +412,29 @@ def test_plot_ilc_writes_the_papers_figures(tmp_path):
     assert [f.name for f in files] == ["ilc_fig6_convergence.png", "ilc_fig7_dcrs_pes.png",
                                        "ilc_fig8_error_norm.png", "ilc_fig9_spectrum.png"]
     assert all(f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for f in files)
+
+
+@pytest.mark.parametrize("stalled_rule, bound", [(True, (1.0, 1.03)), (False, (1.15, 1.30))])
+def test_a_non_synchronous_line_near_a_harmonic_is_averaged_out_not_chased(monkeypatch, stalled_rule, bound):
+    """A line at 6.07 x the spin (0.05 track, 0.07 cycles a revolution from harmonic 6) stays in each
+    8-revolution average: the averaged error stalls above twice its noise. Reset to full steps on every such
+    window (the rule before, ``STALL`` > ``JUMP`` here), the ILC chased the line and ended above the baseline
+    (1.198 x the floor of the line and noise alone, the baseline 1.147 x); with the running mean kept once the
+    error stalls it averages the line out: 1.015 x. A random drive showed it: 1.18 x, now 1.013 x."""
+    import hil.algorithms.ilc as ilc_module
+    from hil.algorithms.base import ZeroInjection
+
+    if not stalled_rule:
+        monkeypatch.setattr(ilc_module, "STALL", 2.0)
+        monkeypatch.setattr(ilc_module, "JUMP", 1.0)
+
+    def final_3sigma(comp, d):
+        seen = []
+        process = comp.process
+        comp.process = lambda k, pes: (seen.append(pes.copy()), process(k, pes))[1]
+        Loop(noise=0.002, seed=3).run(comp, 240 * N, d, extra=lambda j: 0.05 * np.sin(2 * np.pi * 6.07 * j / N))
+        return three_sigma(np.concatenate(seen)[-60 * N:])
+
+    floor = final_3sigma(ZeroInjection(drive_info(), LOOKAHEAD), np.zeros(N))
+    ratio = final_3sigma(IlcCompensator(drive_info(), LOOKAHEAD, revolutions=8, response=EXACT), rro_profile()) / floor
+    assert bound[0] <= ratio <= bound[1]

@@ -29,6 +29,11 @@ HISTORY_LIMIT = 10000  #: per-iteration records kept (the oldest are dropped)
 #: an averaged error this many times its own noise is far from converged: the running mean of
 #: averaged_step_size starts again (full steps), e.g. when the RRO changed
 RESET_RATIO = 2.0
+#: ... unless it stalled: within STALL..JUMP times the last window's. An error that full steps no longer
+#: reduce is one they cannot learn (a non-synchronous line 0.07 cycles a revolution from harmonic 6 on a
+#: random drive: reset every window, the ILC chased the line at gamma 1 and ended at 1.18 x the floor); the
+#: running mean then averages it out. A jump beyond JUMP is a change: full steps again
+STALL, JUMP = 0.9, 1.5
 
 
 def _inverse_lines(values: Any, sectors: int, harmonics: Any,
@@ -256,7 +261,8 @@ class IlcCompensator(Compensator):
     step_size : largest ``gamma`` of (23) while learning (the first update's), in ``(0, 2)``
     averaging : ``>= 1``: ``gamma_i = step_size / min(i + 1, averaging)``, ``i`` the updates since
         learning (re)started or since the averaged error last exceeded ``RESET_RATIO`` times its
-        noise (:func:`averaged_step_size`); 1 is the paper's constant ``gamma_i``
+        noise while falling or jumping (not stalled, ``STALL``/``JUMP``; :func:`averaged_step_size`);
+        1 is the paper's constant ``gamma_i``
     revolutions : ``M >= 2`` revolutions averaged per iteration
     settle : transitional revolutions skipped after a table change, ``>= 0``
     target_3sigma : stop learning (``gamma_i = 0``) when the 3-sigma of the averaged PES is at or
@@ -430,8 +436,10 @@ class IlcCompensator(Compensator):
         target = 2 * noise_3sigma if self.target_3sigma is None else self.target_3sigma
         restart = 2 * target if self.restart_3sigma is None else self.restart_3sigma
         gamma, learning = step_size_schedule(self.step_size, self._learning, self.rro_3sigma, target, restart)
-        if learning and (not self._learning or self.rro_3sigma > RESET_RATIO * noise_3sigma):
-            self.updates = 0  # learning again, or the error is not noise: full steps first
+        last = self.history[-1]["rro_3sigma"] if self.history else None
+        moving = last is None or not STALL * last <= self.rro_3sigma <= JUMP * last
+        if learning and (not self._learning or self.rro_3sigma > RESET_RATIO * noise_3sigma and moving):
+            self.updates = 0  # learning again, or the error is not noise and still falling (or jumped): full steps
         self._learning = learning
         self.gamma = 0.0 if self.frozen or gamma == 0 else averaged_step_size(gamma, self.updates, self.averaging)
         self.history.append({"iteration": self.iteration, "error_norm": self.error_norm,
