@@ -452,15 +452,16 @@ def test_a_step_the_runtime_restarts_is_refused_when_its_time_is_gone():
     assert why is not None and "restarted by link faults" in why, why
 
 
-def test_arc_auto_design_drops_its_weakest_period_where_the_internal_model_cannot_be_solved(monkeypatch):
+def test_arc_auto_design_drops_its_last_period_where_the_internal_model_cannot_be_solved(monkeypatch):
     # untuned-c's detected periods (256, 30, 11 samples) once left eq. (20) unsolved and ARC was refused for
-    # it; the auto design now drops the last (weakest) period and designs again. Periods an operator gives stay.
+    # it; the auto design now drops the last (highest-frequency) period and designs again. Periods an operator
+    # gives stay.
     from hil.algorithms import design, registry
 
     tried = []
 
     class Design:
-        def __init__(self, info, lookahead, periods=None, plant=None):
+        def __init__(self, info, lookahead, periods=None, plant=None, learning_gain="auto", n_q=64):
             tried.append(list(periods))
             if len(periods) > 2:
                 raise ParameterError("periods", periods, "a design with R_o D + kappa_o G- = 1 (residual 0.3)")
@@ -472,3 +473,26 @@ def test_arc_auto_design_drops_its_weakest_period_where_the_internal_model_canno
     assert tried == [[256, 30, 11], [256, 30]]
     with pytest.raises(ParameterError, match="residual"):
         registry.build("arc", info, 40, {"periods": [256, 30, 11]}, model=object())
+    # per-period values of the operator's would not fit fewer periods: the design's own reason is reported
+    tried.clear()
+    with pytest.raises(ParameterError, match="residual"):
+        registry.build("arc", info, 40, {"learning_gain": [0.02, 0.05, 0.05]}, model=object())
+    assert tried == [[256, 30, 11]]
+    tried.clear()  # other parameters of the operator's leave the fallback to it
+    registry.build("arc", info, 40, {"n_q": 32}, model=object())
+    assert tried == [[256, 30, 11], [256, 30]]
+
+
+def test_the_ilc_design_takes_the_operators_m_and_stop_bounds():
+    # review: the design's restart bound refused an operator's larger target, and its target ignored their M
+    model = _model()
+    info = model.info
+    f = model.floor_3sigma
+    own = registry.build("ilc", info, info.sectors, {}, model=model)
+    assert own.target_3sigma == pytest.approx(f * np.sqrt(1 / 8 + 0.05))  # design.RESIDUAL
+    m4 = registry.build("ilc", info, info.sectors, {"m": 4}, model=model)
+    assert m4.revolutions == 4 and m4.target_3sigma == pytest.approx(f * np.sqrt(1 / 4 + 0.05))
+    theirs = registry.build("ilc", info, info.sectors, {"target_3sigma": 2 * f}, model=model)
+    assert theirs.target_3sigma == 2 * f and theirs.restart_3sigma is None  # the compensator's: twice it
+    noise_based = registry.build("ilc", info, info.sectors, {"target_3sigma": None}, model=model)
+    assert noise_based.target_3sigma is None and noise_based.restart_3sigma is None

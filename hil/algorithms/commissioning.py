@@ -341,7 +341,7 @@ class Commissioning:
                 self._start("baseline", BaselineCapture(self.info, self.lookahead, self.budget.baseline_revolutions))
                 return
             self.baseline = baseline_statistics(step.pes)
-            self._baseline_pes = step.pes
+            self._baseline_pes = step.pes.copy()  # the step's array is refilled if it is run again
             peak = float(np.max(np.abs(step.pes)))
             if peak >= BASELINE_ROOM * self.budget.pes_abs_max_track:
                 raise CommissioningError(f"the baseline alone (zero injection) reaches |PES| {peak:.3f} track: no room "

@@ -23,6 +23,8 @@ from .spectrum import Baseline, line_scale, periods_from_hz, periods_from_lines,
 #: 3-sigma); the rule of "twice the average's noise" it replaces stopped at 3 / M of it (M = 8: 17 %), and on a
 #: drive whose RRO was within that never learned at all (a random drive: 1.122 x the floor, 0 % better)
 RESIDUAL = 0.05
+#: an operator's parameter not given (None is a value: the ILC's noise-based target)
+NOT_GIVEN = object()
 #: V^d at this fraction of the commissioned floor's power (MFX-LMS)
 DESIRED = 0.95
 #: relative model error above which an MFX-LMS harmonic adapts at a reduced step (0.3 took shahsavari2014's
@@ -36,16 +38,21 @@ INITIALISATION = 7
 RESONANCE_SHIFT_PCT = 2.0
 
 
-def design_ilc(model: DriveModelFile, info: DriveInfo, lookahead: int, revolutions: int = 8) -> dict[str, Any]:
-    """``IlcCompensator`` arguments from the measured ``S`` and the floor.
+def design_ilc(model: DriveModelFile, info: DriveInfo, lookahead: int, revolutions: int = 8,
+               target_3sigma: Any = NOT_GIVEN, restart_3sigma: Any = NOT_GIVEN) -> dict[str, Any]:
+    """``IlcCompensator`` arguments from the measured ``S`` and the floor (``revolutions`` and the stop rule's
+    bounds as the operator gave them, if given).
 
     The stop rule: an ``M``-revolution average of PES whose residual RRO has variance ``r^2`` and whose
     floor is ``f`` (3-sigma) has 3-sigma ``sqrt(r^2 + f^2 / M)``; learning stops where ``r^2`` is
-    ``RESIDUAL f^2`` and starts again at four times that (``docs/ilc.md``).
+    ``RESIDUAL f^2`` and starts again at four times that (``docs/ilc.md``). Where the operator sets either
+    bound, the other is theirs too (the compensator's default), so the two cannot contradict.
     """
-    f, m = model.floor_3sigma, revolutions
-    return {"response": model.s_measured, "revolutions": m, "target_3sigma": f * np.sqrt(1 / m + RESIDUAL),
-            "restart_3sigma": f * np.sqrt(1 / m + 4 * RESIDUAL)}
+    f, m = model.floor_3sigma, int(revolutions)
+    out = {"response": model.s_measured, "revolutions": m}
+    if target_3sigma is NOT_GIVEN and restart_3sigma is NOT_GIVEN:
+        out.update(target_3sigma=f * np.sqrt(1 / m + RESIDUAL), restart_3sigma=f * np.sqrt(1 / m + 4 * RESIDUAL))
+    return out
 
 
 def path_uncertainty(model: DriveModelFile, harmonics: np.ndarray, channel: Channel = Channel.DAC) -> np.ndarray:
@@ -132,8 +139,9 @@ def design_arc(model: DriveModelFile, info: DriveInfo, lookahead: int,
 
 
 def fewer_periods(defaults: dict[str, Any], exc: ParameterError) -> dict[str, Any] | None:
-    """ARC's auto design again without its last (weakest) detected period, where the internal model of all of
-    them cannot be solved (eq. 20 left a residual: untuned-c's 256, 30 and 11 samples); None: nothing to drop."""
+    """ARC's auto design again without its last detected period (the highest-frequency line's), where the
+    internal model of all of them cannot be solved (eq. 20 left a residual: untuned-c's 256, 30 and 11
+    samples); None: nothing to drop."""
     periods = defaults.get("periods", [])
     if exc.field != "periods" or len(periods) < 2:
         return None
@@ -141,5 +149,6 @@ def fewer_periods(defaults: dict[str, Any], exc: ParameterError) -> dict[str, An
 
 
 DESIGNS = {"ilc": design_ilc, "mfxlms": design_mfxlms, "arc": design_arc}
-#: method -> what to design instead when the auto design is refused (the operator's parameters stay)
-FALLBACKS = {"arc": fewer_periods}
+#: method -> what to design instead when the auto design is refused, and the operator's parameters that rule it
+#: out (given per period, they would not fit fewer periods)
+FALLBACKS = {"arc": (fewer_periods, ("periods", "periods_hz", "gammas", "q", "learning_gain", "weights"))}

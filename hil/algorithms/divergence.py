@@ -143,6 +143,6 @@ class PhaseGuard:
         i = int(np.argmin(t))
         if t[i] < -self.threshold:  # the cos of the window's pooled regression (lag 0)
             s = self._stats[0, 0]
-            cos = _window_sum(s.real, self.pool)[i] / max(_window_sum(np.abs(s), self.pool)[i], 1e-300)
-            return i, float(cos)
+            pooled = complex(_window_sum(s.real, self.pool)[i], _window_sum(s.imag, self.pool)[i])
+            return i, float(pooled.real / max(abs(pooled), 1e-300))
         return None

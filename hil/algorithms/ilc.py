@@ -315,6 +315,7 @@ class IlcCompensator(Compensator):
                           else excitation_amplitude, "revolutions": identification_revolutions,
                           "excitations": identification_excitations}
         self.history: list[dict[str, float]] = []
+        self._last_rro: float | None = None  # the last window's rro_3sigma (None after a restore)
         self._reset()
         if response is None:
             self._measurement = ShapedMeasurement(info, lookahead, Channel.REF, harmonics=self.harmonics,
@@ -436,7 +437,7 @@ class IlcCompensator(Compensator):
         target = 2 * noise_3sigma if self.target_3sigma is None else self.target_3sigma
         restart = 2 * target if self.restart_3sigma is None else self.restart_3sigma
         gamma, learning = step_size_schedule(self.step_size, self._learning, self.rro_3sigma, target, restart)
-        last = self.history[-1]["rro_3sigma"] if self.history else None
+        last, self._last_rro = self._last_rro, self.rro_3sigma
         moving = last is None or not STALL * last <= self.rro_3sigma <= JUMP * last
         if learning and (not self._learning or self.rro_3sigma > RESET_RATIO * noise_3sigma and moving):
             self.updates = 0  # learning again, or the error is not noise and still falling (or jumped): full steps
@@ -492,6 +493,7 @@ class IlcCompensator(Compensator):
                                    np.asarray(state["contraction"], dtype=float),
                                    {int(k): v for k, v in state["modified"].items()})
         self.z, self.iteration, self.gamma, self._learning, self.updates = z, iteration, gamma, learning, updates
+        self._last_rro = None  # the next window is compared with none from before the restore
         self._tables = []  # a restored table: from when it takes effect is not known here
 
     def internals(self) -> dict[str, Any]:

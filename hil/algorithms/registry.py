@@ -61,15 +61,23 @@ def build(method: str, info: DriveInfo, lookahead: int, params: dict[str, Any],
         raise ParameterError("model", None, f"a commissioned drive model for {method}: run `commission` first, "
                              "or give one (hil run --model FILE)")
     try:
-        defaults = {} if model is None else DESIGNS[method](model, info, lookahead, **design_opts)
+        if model is None:
+            defaults = {}
+        else:  # the operator's values of the design function's own arguments (e.g. the ILC's M) shape it too
+            design = DESIGNS[method]
+            shared = {k: v for k, v in kwargs.items() if k in inspect.signature(design).parameters}
+            defaults = design(model, info, lookahead, **design_opts, **shared)
+        fallback, ruled_out = FALLBACKS.get(method, (None, ()))
+        first: ParameterError | None = None
         while True:
             try:
                 return cls(info, lookahead, **{**defaults, **kwargs})
             except ParameterError as exc:
-                fallback = FALLBACKS.get(method)
-                retry = None if fallback is None or exc.field in given or design_opts else fallback(defaults, exc)
+                first = first or exc
+                retry = None if fallback is None or set(given) & set(ruled_out) or design_opts else \
+                    fallback(defaults, exc)
                 if retry is None:
-                    raise
+                    raise first from None if exc is first else exc
                 defaults = retry
     except ParameterError as exc:  # name the field as the operator spelled it
         raise ParameterError(given.get(exc.field, exc.field), exc.value, exc.allowed) from exc
