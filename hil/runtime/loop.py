@@ -195,7 +195,7 @@ class CompensatorLoop:
                                        errors=min(sum(self.link.counters.rejected.values()), 0xFFFF)))
 
     def _frame(self, f) -> list[tuple[int, np.ndarray]]:
-        """Account for one received frame; the PES blocks it places, as ``(first_sample, pes)``."""
+        """Account for one received frame; the PES batches it places, as ``(first_sample, counts)``."""
         if isinstance(f, codec.DriveSync):
             return self._sync(int(f.sample_index))
         if isinstance(f, codec.DriveStatus):
@@ -221,6 +221,7 @@ class CompensatorLoop:
         return []
 
     def _placed(self, placed: list[tuple[int, codec.PesBatch]]) -> list[tuple[int, np.ndarray]]:
+        """``(first_sample, counts)`` of the batches ``placed`` that are accepted."""
         out = [got for skipped, f in placed if (got := self._at(f, skipped)) is not None]
         self.counters.pes_dropped = self.pes_order.dropped + self._passed
         self.counters.pes_reordered = self.pes_order.reordered
@@ -242,7 +243,7 @@ class CompensatorLoop:
         self.pes_next = k + self.batch
         self.pes_received = max(self.pes_received, self.pes_next)
         self.counters.pes_batches += 1
-        return k, np.asarray(f.counts, dtype=float) * self.info.pes_lsb_track
+        return k, f.counts  # raw counts: scaled once per block in _run
 
     def _release(self) -> list[tuple[int, np.ndarray]]:
         """Nothing followed a waiting batch: decide on it now."""
@@ -309,15 +310,18 @@ class CompensatorLoop:
             frames = self.link.poll(0.02)
             c.receive_cpu_s += time.thread_time() - cpu
             now = time.perf_counter()
-            blocks: list[tuple[int, np.ndarray]] = []
             placed = [got for f in frames for got in self._frame(f)] + ([] if frames else self._release())
             if not placed and now - last_pes > self.timeout_s:  # after a stall of ours, PES waiting counts
                 raise LinkFault(f"no PES from the drive for {self.timeout_s} s")
-            for got in placed:
-                if blocks and blocks[-1][0] + blocks[-1][1].size == got[0]:
-                    blocks[-1] = (blocks[-1][0], np.concatenate([blocks[-1][1], got[1]]))
-                else:
-                    blocks.append(got)
+            runs: list[tuple[int, list[np.ndarray]]] = []  # contiguous batches: (first sample, their counts)
+            end = None
+            for k, counts in placed:
+                if k != end:
+                    runs.append((k, []))
+                runs[-1][1].append(counts)
+                end = k + counts.size
+            lsb = self.info.pes_lsb_track
+            blocks = [(k, (parts[0] if len(parts) == 1 else np.concatenate(parts)) * lsb) for k, parts in runs]
             if blocks and now - last_pes > self.stall_s:
                 c.pes_stalls += 1
             t0 = time.perf_counter()
