@@ -546,3 +546,18 @@ def test_few_harmonics_run_with_the_guard_on_and_cancel_their_rro():
     run = simulate(comp, 40, rro=rro, **LOW_NOISE)
     assert harmonic_rms(run.pes[25 * N:], few) < 0.1 * base
     assert run.log[-1]["fault"] == "" and run.log[-1]["revolution"] == 40
+
+
+@pytest.mark.parametrize("core", ["compiled", "numpy"])
+def test_step_size_law_does_not_freeze_on_a_young_v_h_window(core):
+    """A noise-dominated drive (RRO a tenth of the preset's, sensor noise 0.01 track) with ``V^d`` at the
+    design's 0.95^2 of the floor's power: the first sub-blocks' ``V_h`` (8 samples) scatter below ``V^d`` and
+    froze the law for good, since a frozen law restarts only above ``V_ub = mu_ub / rho + V^d``, which this
+    PES never reaches (a random drive: MFX-LMS at its baseline, 1.13 x the floor). Until the window is full
+    the law steps at ``max(0, mu)`` and the adaptation runs."""
+    floor = float(np.mean(simulate(None, 40, rro=0 * RRO, noise=0.01, force=3e-5).pes[20 * N:] ** 2))
+    for seed in (1, 2, 3):
+        comp = MfxLmsCompensator(INFO, 16, MODEL, harmonics="1-59", v_d=0.95 ** 2 * floor, v_h_revolutions=8,
+                                 mu_ub=0.005, rho=0.005 / floor, core=core)
+        run = simulate(comp, 40, rro=0.1 * RRO, noise=0.01, force=3e-5, seed=seed)
+        assert np.linalg.norm(comp.theta) > 0 and any(x["adapting"] for x in run.log[-N // 8:]), seed

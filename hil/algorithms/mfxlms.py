@@ -636,7 +636,7 @@ class MfxLmsCompensator(Compensator):
         if not self.frozen:
             if self.algorithm == "mfxlms":
                 self.mu, self.adapting = variable_step_size(self.v_h, self.adapting, self.mu_ub, self.rho,
-                                                            self.v_d)
+                                                            self.v_d, self._v_count >= self._v_buf.size)
             else:
                 self.mu = self.mu_ub
             if self.mu > 0 and self._any_active:

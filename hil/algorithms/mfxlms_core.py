@@ -52,12 +52,16 @@ def sub_block_length(k: int, k0: int, remaining: int, update_block: int, sectors
 
 @numba.njit(cache=True)
 def variable_step_size(v_h: float, adapting: bool, mu_ub: float, rho: float,
-                       v_d: float) -> tuple[float, bool]:
+                       v_d: float, settled: bool = True) -> tuple[float, bool]:
     """Our step-size law with hysteresis (docs/mfxlms.md): returns ``(mu, adapting)``.
 
     Adapting: ``mu = min(mu_ub, rho (v_h - v_d))``, freezing when ``v_h <= v_d``;
-    frozen: restart when ``v_h > V_ub = mu_ub/rho + v_d``.
+    frozen: restart when ``v_h > V_ub = mu_ub/rho + v_d``. Until ``settled`` (the ``V_h`` window full)
+    the estimate is too young to freeze on: an adapting law steps at ``max(0, mu)`` and stays adapting (a
+    first sub-block's ``V_h`` below ``v_d`` froze it for good on a drive whose RRO was within ``V_ub``).
     """
+    if adapting and not settled:
+        return max(0.0, min(mu_ub, rho * (v_h - v_d))), True
     if adapting and v_h <= v_d or not adapting and v_h <= mu_ub / rho + v_d:
         return 0.0, False
     return min(mu_ub, rho * (v_h - v_d)), True
@@ -276,7 +280,7 @@ def run_span(k: int, k0: int, e: np.ndarray, lookahead: int, update_block: int, 
         if not frozen:
             if variable:
                 mu, adapting = variable_step_size(state[V_H], state[ADAPTING] != 0.0, params[MU_UB], params[RHO],
-                                                  params[V_D])
+                                                  params[V_D], state[V_COUNT] >= v_buf.size)
                 state[MU], state[ADAPTING] = mu, 1.0 if adapting else 0.0
             else:
                 state[MU] = params[MU_UB]
