@@ -482,6 +482,16 @@ def test_arc_auto_design_drops_its_last_period_where_the_internal_model_cannot_b
     registry.build("arc", info, 40, {"n_q": 32}, model=object())
     assert tried == [[256, 30, 11], [256, 30]]
 
+    class Refused(Design):  # the fewer periods refused too (by their margins): both reasons are told
+        def __init__(self, info, lookahead, periods=None, plant=None, learning_gain="auto", n_q=64):
+            if len(periods) > 2:
+                super().__init__(info, lookahead, periods)
+            raise ParameterError("margins", {"phase_margin_deg": 28.2}, "phase margin > 29.5 deg")
+
+    monkeypatch.setattr(registry, "compensator_class", lambda method: Refused)
+    with pytest.raises(ParameterError, match=r"phase margin > 29.5 deg \(designed again after periods=.*residual"):
+        registry.build("arc", info, 40, {}, model=object())
+
 
 def test_the_ilc_design_takes_the_operators_m_and_stop_bounds():
     # review: the design's restart bound refused an operator's larger target, and its target ignored their M

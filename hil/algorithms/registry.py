@@ -76,8 +76,11 @@ def build(method: str, info: DriveInfo, lookahead: int, params: dict[str, Any],
                 first = first or exc
                 retry = None if fallback is None or set(given) & set(ruled_out) or design_opts else \
                     fallback(defaults, exc)
+                if retry is None and exc is not first:  # the last design's reason, and why the first was not
+                    raise ParameterError(exc.field, exc.value, f"{exc.allowed} (designed again after "
+                                         f"{first.field}={first.value!r}: {first.allowed})") from first
                 if retry is None:
-                    raise first from None if exc is first else exc
+                    raise
                 defaults = retry
     except ParameterError as exc:  # name the field as the operator spelled it
         raise ParameterError(given.get(exc.field, exc.field), exc.value, exc.allowed) from exc

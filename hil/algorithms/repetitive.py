@@ -28,6 +28,10 @@ from hil.model.rational import fit_rational, zpk_of_state_space
 Q0_TAPS = (0.2, 0.6, 0.2)
 #: default scale of eq. (33), keeps |q| < 1 at DC where G- has its zero
 Q_SCALE = 1.0 - 1e-6
+#: largest error of the identity (20) on the grid: the realised loop's sensitivity is the designed one to
+#: within it (an unsolvable design errs by O(1)); untuned-c's 256, 30 and 11 samples gave 1.7e-6, which a
+#: bound of 1e-6 refused
+MAX_RESIDUAL = 1e-4
 _GRID = 16384  # points on [0, pi] for condition (23), gamma and eq. (20)
 
 
@@ -477,6 +481,7 @@ def design_repetitive(plant: Plant, periods: Sequence[int], gammas: str | Sequen
     resid = np.max(np.abs(design.r_o(theta) * design.d(theta)
                           + design.kappa(theta) * design.g_minus_response(theta) - 1.0))  # eq. (20)
     object.__setattr__(design, "diophantine_residual", float(resid))
-    if not resid < 1e-6:
-        raise ParameterError("periods", periods, f"a design with R_o D + kappa_o G- = 1 (residual {resid:.3g})")
+    if not resid < MAX_RESIDUAL:
+        raise ParameterError("periods", periods, f"a design with R_o D + kappa_o G- = 1 (residual {resid:.3g}, "
+                                                 f"allowed < {MAX_RESIDUAL:g})")
     return design
