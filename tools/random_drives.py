@@ -4,7 +4,8 @@
 
 Sample rates 8-60 kHz, 100-500 sectors, up to 16 modes (resonances placed up to above Nyquist), RRO flat
 or decaying over up to sectors/2 harmonics (5-25 % of the track, 3-sigma, before the drive's loop), 0-2
-non-synchronous lines, sensor noise from none to large.
+non-synchronous lines, sensor noise from none to large, converters of 12-16 bits over ranges and injection
+limits drawn too.
 A draw is kept only when the drive's own loop is stable with at least 3 dB / 25 deg of margin (a drive a
 servo engineer would ship); each kept preset's path is printed on stdout, its margins on stderr. Nothing
 here is tuned to the compensator: the draws are uniform or log-uniform over the ranges above.
@@ -69,8 +70,10 @@ def draw(rng: np.random.Generator, name: str) -> str:
         f"input_delay_s = {rng.uniform(5e-6, 2e-5):.3e}", "modes = [", *modes, "]",
         "", "[controller]", f"crossover_hz = {fs / rng.uniform(18, 30):.1f}",
         f"lead_ratio = {rng.uniform(10, 16):.2f}", f"integrator_ratio = {rng.uniform(5, 8):.2f}",
-        "", "[converters]", "pes_range_track = 2.0", "dac_full_scale = 0.5",
-        f"dac_bits = {int(rng.choice([14, 16]))}", "ref_range_track = 1.0", "injection_limit = 0.5",
+        "", "[converters]", f"pes_range_track = {rng.uniform(1, 4):.2f}",
+        f"dac_full_scale = {np.exp(rng.uniform(np.log(0.2), np.log(2))):.3f}",
+        f"dac_bits = {int(rng.integers(12, 17))}", f"ref_range_track = {rng.uniform(0.5, 2):.2f}",
+        f"injection_limit = {rng.uniform(0.25, 1):.2f}",
         "", "[disturbances]",
         f"rro = {{ harmonics = [1, {harmonics}], amplitude_track = {amplitude:.4g}, "
         f"decay = {decay:.3f}, spread = 0.3, seed = {int(rng.integers(1, 10000))} }}",
