@@ -506,3 +506,30 @@ def test_the_ilc_design_takes_the_operators_m_and_stop_bounds():
     assert theirs.target_3sigma == 2 * f and theirs.restart_3sigma is None  # the compensator's: twice it
     noise_based = registry.build("ilc", info, info.sectors, {"target_3sigma": None}, model=model)
     assert noise_based.target_3sigma is None and noise_based.restart_3sigma is None
+
+
+def test_lines_left_above_the_line_error_are_measured_again_with_the_time_left():
+    # a channel measured early leaves time that the other's weak lines may need (a random 59 kHz drive's R ended
+    # within 1.6 dB, the target 1 dB, with 40 % of the budget unused; measured again: 0.94 dB in 115 s)
+    from dataclasses import replace as with_
+
+    from hil.algorithms import commissioning as c
+
+    plan, _ = drive_plan("graham2006", "fit")
+    r = plan.responses["r_measured"]
+    weak = np.zeros(r.harmonics.size, bool)
+    weak[[40, 45, 50]] = True
+    beta = np.where(weak, 0.2, np.minimum(r.beta_hi, 0.5 * c.N_SIGMA * c.LINE_ERROR))
+    plan.responses["r_measured"] = with_(r, beta_lo=np.minimum(r.beta_lo, beta), beta_hi=beta,
+                                          phi=np.where(weak, 0.0, np.minimum(r.phi, 0.05)))
+    s = plan.responses["s_measured"]
+    plan.responses["s_measured"] = with_(s, beta_lo=0 * s.beta_lo, beta_hi=0 * s.beta_hi, phi=0 * s.phi)
+    budget = plan.budget.seconds * plan.info.fs_hz
+    plan.samples = int(budget * (1 - 0.5 * c.AGAIN_SHARE))  # too little time left: the fit
+    plan._again_or_fit()
+    assert plan.stage == "fit"
+    plan.samples = int(budget / 2)
+    plan._again_or_fit()
+    assert plan.stage == "again_r_harmonics" and plan.step.harmonics.tolist() == r.harmonics[weak].tolist()
+    plan._again_or_fit()  # each channel once
+    assert plan.stage == "fit"

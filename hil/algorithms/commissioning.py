@@ -63,8 +63,12 @@ SIZED_FRACTION = 0.45
 WINDOW_SAMPLES = 1024
 PROBES = 8
 #: shares of a channel's time taken by its sized stages: the first shaped pass, its refinement, the lines
-#: the refinement left above LINE_ERROR measured again alone (pooled in), the grid
+#: the refinement left above LINE_ERROR measured again alone (pooled in), the grid; a stage may also take
+#: what the channel's earlier stages left of their shares
 STAGE_SHARES = {"first": 0.2, "refine": 0.35, "focus": 0.15, "grid": 0.3}
+#: a pass of the lines still above LINE_ERROR, once every channel is measured, needs this share of the budget
+#: left; the bounds of a measurement are N_SIGMA standard errors
+AGAIN_SHARE, N_SIGMA = 0.1, 3.0
 #: a line an earlier pass measured to LINE_ERROR still gets this share of a pass's information (a lower
 #: bound of the need: its stated uncertainty is itself an estimate from the spread of a few estimates)
 NEED_FLOOR = 0.05
@@ -212,6 +216,8 @@ class Commissioning:
         self._baseline_tries = 0
         self._redone = 0  # measurements run again after their PES was lost
         self._allotment: dict[Channel, float] = {}  # channel -> drive samples for its sized stages
+        self._spent: dict[Channel, int] = {}  # channel -> drive samples its ended sized stages were scheduled for
+        self._again: set[Channel] = set()  # channels measured once more with the time left
         self._phase = ""  # the sized stage running: first, refine, focus or grid
         self._first: FrequencyResponse | None = None  # the first shaped pass, pooled into the refinement
         self._refined: FrequencyResponse | None = None  # the refinement, while its weak lines are measured again
@@ -385,18 +391,47 @@ class Commissioning:
                 measured = self._refined
             self._start_sized(channel, measured, "grid")
             return
+        if self._phase == "again":
+            try:
+                self.responses[f"{key}_measured"] = pooled(self.responses[f"{key}_measured"], step.result())
+            except LostPesError:
+                raise
+            except IdentificationError:  # nothing usable: the measurement stands as it was
+                pass
+            self._again_or_fit()
+            return
         self.responses[f"{key}_grid"] = step.result()
         rest = [c for c in self._order if f"{_key(c)}_grid" not in self.responses]
         if rest:
             self._next_probe(rest[0])
         else:
-            self.stage = "fit"
+            self._again_or_fit()
+
+    def _again_or_fit(self) -> None:
+        """Every channel measured: the time left measures once more the harmonics each one left above
+        ``LINE_ERROR`` (a channel done early leaves time the other's lines may need: a random 59 kHz drive's R
+        ended within 1.6 dB where 1 dB was the target, with 40 % of the budget unused), then the fit."""
+        left = self.budget.seconds * self.info.fs_hz - self.samples
+        if left >= AGAIN_SHARE * self.budget.seconds * self.info.fs_hz:
+            for channel in self._order:
+                measured = self.responses[f"{_key(channel)}_measured"]
+                weak = measured.relative_uncertainty > N_SIGMA * LINE_ERROR
+                if weak.any() and channel not in self._again:
+                    self._again.add(channel)
+                    self._phase = "again"
+                    self._start(f"again_{_key(channel)}_harmonics",
+                                self._sized(channel, measured, measured.harmonics[weak], self.info.sectors,
+                                            LINE_ERROR, "again", prior=measured))
+                    return
+        self.stage = "fit"
 
     def _start_sized(self, channel: Channel, estimate: FrequencyResponse, phase: str,
                      harmonics: np.ndarray | None = None, prior: FrequencyResponse | None = None) -> None:
         """Start ``phase`` of ``channel``'s sized stages (first, refine, focus, grid), shaped on ``estimate``;
         ``prior``: the estimate the pass will be pooled with (its lines' power follows what they still need)."""
         key, n = _key(channel), self.info.sectors
+        if self._phase in ("first", "refine", "focus"):  # this channel's sized stage just ended: its time counts
+            self._spent[channel] = self._spent.get(channel, 0) + self.step.end - self.step.start
         self._phase = phase
         if phase == "grid":
             self.responses[f"{key}_measured"] = estimate
@@ -454,12 +489,18 @@ class Commissioning:
 
     def _allotted(self, channel: Channel, stage: str) -> float:
         """Drive samples the ``stage`` of ``channel`` may take: its share of the channel's equal part of
-        what was left of the budget's time when the channel's first sized stage began."""
+        what was left of the budget's time when the channel's first sized stage began, and what the
+        channel's earlier sized stages left of theirs (a random 59 kHz drive's focus pass had ended short
+        of 1 dB on R with 40 % of the budget unused)."""
         if channel not in self._allotment:
             left = self.budget.seconds * self.info.fs_hz - self.samples
             waiting = sum(1 for c in self._order if f"{_key(c)}_grid" not in self.responses)
             self._allotment[channel] = 0.9 * left / max(waiting, 1)
-        return self._allotment[channel] * STAGE_SHARES[stage]
+        if stage == "again":  # what is left, as the caller bounds it
+            return np.inf
+        stages = list(STAGE_SHARES)
+        upto = sum(STAGE_SHARES[s] for s in stages[:stages.index(stage) + 1])
+        return max(0.0, self._allotment[channel] * upto - self._spent.get(channel, 0))
 
     def _sized(self, channel: Channel, estimate: FrequencyResponse, harmonics: np.ndarray, period: int,
                line_error: float, stage: str, prior: FrequencyResponse | None = None) -> SensitivityMeasurement:
