@@ -65,7 +65,8 @@ def build(method: str, info: DriveInfo, lookahead: int, params: dict[str, Any],
             defaults = {}
         else:  # the operator's values of the design function's own arguments (e.g. the ILC's M) shape it too
             design = DESIGNS[method]
-            shared = {k: v for k, v in kwargs.items() if k in inspect.signature(design).parameters}
+            own = [p for p in inspect.signature(design).parameters if p not in ("model", "info", "lookahead")]
+            shared = {k: v for k, v in kwargs.items() if k in own}
             defaults = design(model, info, lookahead, **design_opts, **shared)
         fallback, ruled_out = FALLBACKS.get(method, (None, ()))
         first: ParameterError | None = None
