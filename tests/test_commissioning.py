@@ -533,3 +533,11 @@ def test_lines_left_above_the_line_error_are_measured_again_with_the_time_left()
     assert plan.stage == "again_r_harmonics" and plan.step.harmonics.tolist() == r.harmonics[weak].tolist()
     plan._again_or_fit()  # each channel once
     assert plan.stage == "fit"
+
+    def no_pass(*args, **kwargs):
+        raise CommissioningError("no DAC excitation fits the budget")
+
+    plan._again.clear()
+    plan._sized = no_pass  # a pass that cannot be sized leaves the measurement as it is: no refusal
+    plan._again_or_fit()
+    assert plan.stage == "fit" and plan.error is None

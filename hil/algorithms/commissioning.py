@@ -418,10 +418,13 @@ class Commissioning:
                 weak = measured.relative_uncertainty > N_SIGMA * LINE_ERROR
                 if weak.any() and channel not in self._again:
                     self._again.add(channel)
+                    try:
+                        step = self._sized(channel, measured, measured.harmonics[weak], self.info.sectors,
+                                           LINE_ERROR, "again", prior=measured)
+                    except (CommissioningError, ParameterError):  # no pass fits: the measurement stands
+                        continue
                     self._phase = "again"
-                    self._start(f"again_{_key(channel)}_harmonics",
-                                self._sized(channel, measured, measured.harmonics[weak], self.info.sectors,
-                                            LINE_ERROR, "again", prior=measured))
+                    self._start(f"again_{_key(channel)}_harmonics", step)
                     return
         self.stage = "fit"
 
