@@ -218,7 +218,7 @@ class Commissioning:
         self._allotment: dict[Channel, float] = {}  # channel -> drive samples for its sized stages
         self._spent: dict[Channel, int] = {}  # channel -> drive samples its ended sized stages were scheduled for
         self._again: set[Channel] = set()  # channels measured once more with the time left
-        self._phase = ""  # the sized stage running: first, refine, focus or grid
+        self._phase = ""  # the sized stage running: first, refine, focus, grid, or again (the last pass)
         self._first: FrequencyResponse | None = None  # the first shaped pass, pooled into the refinement
         self._refined: FrequencyResponse | None = None  # the refinement, while its weak lines are measured again
         #: revolutions in the budget's 3-sigma window
@@ -493,8 +493,7 @@ class Commissioning:
     def _allotted(self, channel: Channel, stage: str) -> float:
         """Drive samples the ``stage`` of ``channel`` may take: its share of the channel's equal part of
         what was left of the budget's time when the channel's first sized stage began, and what the
-        channel's earlier sized stages left of theirs (a random 59 kHz drive's focus pass had ended short
-        of 1 dB on R with 40 % of the budget unused)."""
+        channel's earlier sized stages left of theirs; the last pass (``again``) takes what is left."""
         if channel not in self._allotment:
             left = self.budget.seconds * self.info.fs_hz - self.samples
             waiting = sum(1 for c in self._order if f"{_key(c)}_grid" not in self.responses)
