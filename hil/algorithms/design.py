@@ -150,5 +150,5 @@ def fewer_periods(defaults: dict[str, Any], exc: ParameterError) -> dict[str, An
 
 DESIGNS = {"ilc": design_ilc, "mfxlms": design_mfxlms, "arc": design_arc}
 #: method -> what to design instead when the auto design is refused, and the operator's parameters that rule it
-#: out (given per period, they would not fit fewer periods)
-FALLBACKS = {"arc": (fewer_periods, ("periods", "periods_hz", "gammas", "q", "learning_gain", "weights"))}
+#: out (given per period, they would not fit fewer periods; design options such as periods_hz rule it out too)
+FALLBACKS = {"arc": (fewer_periods, ("periods", "gammas", "q", "learning_gain", "weights"))}

@@ -315,7 +315,6 @@ class IlcCompensator(Compensator):
                           else excitation_amplitude, "revolutions": identification_revolutions,
                           "excitations": identification_excitations}
         self.history: list[dict[str, float]] = []
-        self._last_rro: float | None = None  # the last window's rro_3sigma (None after a restore)
         self._reset()
         if response is None:
             self._measurement = ShapedMeasurement(info, lookahead, Channel.REF, harmonics=self.harmonics,
@@ -330,6 +329,7 @@ class IlcCompensator(Compensator):
         self._switch_at = 0
         self.iteration, self.gamma, self._learning = 0, self.step_size, True
         self.updates = 0  # updates since learning (re)started: i of averaged_step_size
+        self._last_rro: float | None = None  # the last window's rro_3sigma (none before the first, or a restore)
         self.response: FrequencyResponse | None = None
         self.design: RobustDesign | None = None
         self._measurement: ShapedMeasurement | None = None
@@ -493,7 +493,6 @@ class IlcCompensator(Compensator):
                                    np.asarray(state["contraction"], dtype=float),
                                    {int(k): v for k, v in state["modified"].items()})
         self.z, self.iteration, self.gamma, self._learning, self.updates = z, iteration, gamma, learning, updates
-        self._last_rro = None  # the next window is compared with none from before the restore
         self._tables = []  # a restored table: from when it takes effect is not known here
 
     def internals(self) -> dict[str, Any]:
