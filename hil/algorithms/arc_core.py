@@ -40,7 +40,7 @@ class ArcSignals:
         caps = [plant.delay + c, plant.delay + c, max(plant.delay, taps) + c, taps + c]
         caps += [s.history + c for s in stages]
         caps += [s.delay + s.q.size // 2 + c for s in stages]
-        self.cap = np.array(caps, dtype=np.int64)
+        self.cap = 2 ** np.ceil(np.log2(caps)).astype(np.int64)  # powers of two: a slot is a mask
         self.off = np.concatenate([[0], np.cumsum(2 * self.cap)[:-1]]).astype(np.int64)
         self.mem = np.zeros(int(2 * self.cap.sum()))  # each value twice: any window is one contiguous run
         firs = [(f, lag) for s in stages for f, lag in ((s.t, s.t_lag), (s.a, s.a_lag), (s.q, s.q_lag))]
@@ -152,7 +152,7 @@ def _flat_state_space(sos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
 
 @numba.njit(cache=True)
 def _slot(cap, ring, j):
-    return (j % cap[ring] + cap[ring]) % cap[ring]
+    return j & (cap[ring] - 1)  # in [0, cap) for negative j too (two's complement)
 
 
 @numba.njit(cache=True)
@@ -190,18 +190,20 @@ def _fir(mem, off, cap, ring, taps, toff, tlen, tlag, f, s):
 
 @numba.njit(cache=True)
 def _state_space(a, b, c, d, x, u):
-    """One sample of ``y = C x + D u``, ``x <- A x + B u`` (``x`` in place)."""
+    """One sample of ``y = C x + D u``, ``x <- A x + B u`` (``x`` in place, no allocation). ``A`` is the block
+    lower-triangular cascade of :func:`~hil.model.rational.sos_state_space`, two states a section: sections
+    are updated from the last up, each reading only its own states and those of the sections before it (the
+    zeros above are skipped: the same sums)."""
     m = x.size
     y = d * u
     for i in range(m):
         y += c[i] * x[i]
-    nxt = np.empty(m)
-    for i in range(m):
-        acc = b[i] * u
-        for j in range(m):
-            acc += a[i, j] * x[j]
-        nxt[i] = acc
-    x[:] = nxt
+    for i in range(m - 2, -1, -2):
+        r0, r1 = b[i] * u, b[i + 1] * u
+        for j in range(i + 2):
+            r0 += a[i, j] * x[j]
+            r1 += a[i + 1, j] * x[j]
+        x[i], x[i + 1] = r0, r1
     return y
 
 
@@ -345,8 +347,7 @@ def _bound(w, q_bound, t_o, t_q, t_bound, nfft):
     norm = np.sqrt(np.sum(w * w))
     if norm > q_bound:
         w *= q_bound / norm
-    with numba.objmode(spectrum="complex128[:]"):  # pocketfft, as the reference's
-        spectrum = np.fft.rfft(w, nfft)
+    spectrum = np.fft.rfft(w, nfft)  # pocketfft compiled in (rocket-fft), as the reference's
     over = False  # |t_o + t_q Theta|^2 > t_bound^2 anywhere (real arithmetic: no complex abs or product)
     limit = t_bound * t_bound
     for i in range(t_o.size):
