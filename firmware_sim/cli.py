@@ -186,7 +186,9 @@ def _run(args: argparse.Namespace) -> int:
     from hil.runtime.priority import raise_priority
 
     sched = raise_priority(args.rt_priority)
-    where = f"socketcand://{port.address[0]}:{port.address[1]}" if isinstance(port, SocketcandServer) else args.link
+    where = args.link
+    if isinstance(port, SocketcandServer):  # lockstep: throughput counts, not latency (hil.protocol.link)
+        where = f"socketcand://{port.address[0]}:{port.address[1]}" + ("?tcp_tune=0" if args.mode == "lockstep" else "")
     print(json.dumps({"ready": where, "preset": preset.name, "mode": args.mode, "scheduling": sched}), flush=True)
     try:
         node.serve(seconds=args.seconds)

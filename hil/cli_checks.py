@@ -73,7 +73,8 @@ def _tcp_probe(host: str, port: int, timeout: float = 3.0) -> str | None:
         return exc.strerror or str(exc)
 
 
-LINK_ALLOWED = "socketcand://HOST:PORT (e.g. the URL firmware-sim prints) or socketcan://CHANNEL"
+LINK_ALLOWED = ("socketcand://HOST:PORT[?tcp_tune=0] (e.g. the URL firmware-sim prints) or "
+                "socketcan://CHANNEL")
 
 
 def _check_link(link: str | None) -> None:
@@ -92,6 +93,10 @@ def _check_link(link: str | None) -> None:
     if url.scheme not in ("socketcand", "socketcan"):
         raise UsageError("--link", link, LINK_ALLOWED, f"unknown scheme {url.scheme!r}" if url.scheme else
                          "no scheme")
+    try:
+        bus_config(link)
+    except ValueError as exc:
+        raise UsageError("--link", link, LINK_ALLOWED, str(exc).split(": ", 1)[-1]) from None
     if url.scheme == "socketcan":
         if not (url.netloc or url.path.lstrip("/")):
             raise UsageError("--link", link, LINK_ALLOWED, "no channel")

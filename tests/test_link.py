@@ -2,6 +2,7 @@
 
 import os
 import socket
+from urllib.parse import urlparse
 
 import numpy as np
 import pytest
@@ -95,7 +96,8 @@ def test_out_of_range_injection_never_reaches_the_drive_and_is_counted():
 @pytest.mark.slow
 def test_malformed_frames_are_counted_and_rejected_by_the_drive():
     with drive_process("graham2006", seed=1) as (proc, url):
-        host, port = url.split("//")[1].split(":")
+        address = urlparse(url)
+        host, port = address.hostname, address.port
         s = socket.create_connection((host, int(port)))
         s.recv(64)
         s.sendall(b"< open can0 >")
@@ -140,6 +142,21 @@ def test_bus_config_follows_python_can_conventions(monkeypatch):
     assert bus_config("socketcan://vcan0")["channel"] == "vcan0"
     with pytest.raises(ValueError, match="allowed socketcand"):
         bus_config("udp://x")
+
+
+def test_tcp_tune_is_on_unless_the_link_url_turns_it_off():
+    """python-can's ``tcp_tune`` (TCP_NODELAY and QUICKACK) by default; ``?tcp_tune=0`` (what a lockstep
+    firmware-sim prints) off; any other value or option refused, naming it."""
+    assert bus_config("socketcand://127.0.0.1:5")["tcp_tune"] is True
+    cfg = bus_config("socketcand://127.0.0.1:5/can1?tcp_tune=0")
+    assert [cfg[k] for k in ("interface", "host", "port", "channel", "tcp_tune")] == [
+        "socketcand", "127.0.0.1", 5, "can1", False]
+    for bad, named in (("?tcp_tune=2", "tcp_tune='2'"), ("?tcp_tune=0&tcp_tune=1", "tcp_tune='0,1'"),
+                       ("?nodelay=1", "nodelay")):
+        with pytest.raises(ValueError, match=named):
+            bus_config("socketcand://127.0.0.1:5" + bad)
+    with pytest.raises(ValueError, match="tcp_tune"):
+        bus_config("socketcan://vcan0?tcp_tune=0")
 
 
 def _has_vcan() -> bool:

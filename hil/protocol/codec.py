@@ -151,6 +151,9 @@ def _saturate(signals: dict[str, Any], names: tuple[str, ...]) -> dict[str, Any]
     return signals
 
 
+_FLAG_SIGNALS = tuple((f"flag_{f.name.lower()}", int(f)) for f in StatusFlags)  # DBC signal name, bit
+
+
 @dataclass(frozen=True)
 class DriveStatus(_Frame):
     """DRIVE_STATUS, once a revolution: the drive's state, its flags and its counters (saturated at 65535)."""
@@ -167,12 +170,12 @@ class DriveStatus(_Frame):
         if not isinstance(self.flags, int) or self.flags & ~sum(StatusFlags):
             raise ParameterError("DriveStatus.flags", self.flags, "StatusFlags (bits 0..5)")
         s = {"state": self.state, "late": self.late, "lost": self.lost, "clamped": self.clamped}
-        s.update({f"flag_{f.name.lower()}": int(f in StatusFlags(self.flags)) for f in StatusFlags})
+        s.update({name: int(self.flags & bit != 0) for name, bit in _FLAG_SIGNALS})
         return _saturate(s, self.counters)
 
     @classmethod
     def from_signals(cls, s: dict[str, Any]) -> DriveStatus:
-        flags = StatusFlags(sum(f for f in StatusFlags if s[f"flag_{f.name.lower()}"]))
+        flags = StatusFlags(sum(bit for name, bit in _FLAG_SIGNALS if s[name]))
         return cls(_enum(DriveState, s["state"], "state"), flags, s["late"], s["lost"], s["clamped"])
 
 
@@ -374,18 +377,27 @@ def layout(fd: bool) -> tuple[int, int, dict[Channel, int]]:
 def _checked(message: cantools.database.can.Message, signals: dict[str, Any]) -> dict[str, Any]:
     """Encode-side range checks naming the field (ParameterError); plain ints and floats out."""
     out = {}
+    ranges = _ranges(message.name)
     for name, value in signals.items():
-        sig = message.get_signal_by_name(name)
-        if sig.is_float:
+        is_float, lo, hi = ranges[name]
+        if is_float:
             if not isinstance(value, int | float | np.floating) or not abs(value) <= _FLOAT32_MAX:
                 raise ParameterError(f"{message.name}.{name}", value, "finite float32")
             out[name] = float(value)
             continue
-        lo = -(1 << (sig.length - 1)) if sig.is_signed else 0
-        hi = (1 << (sig.length - (1 if sig.is_signed else 0))) - 1
         if not isinstance(value, int | np.integer) or not lo <= value <= hi:
             raise ParameterError(f"{message.name}.{name}", value, f"integer in [{lo}, {hi}]")
         out[name] = int(value)
+    return out
+
+
+@functools.cache
+def _ranges(message: str) -> dict[str, tuple[bool, int, int]]:
+    """``signal -> (is_float, lo, hi)`` of a message: the raw range its bits hold."""
+    out = {}
+    for sig in database().get_message_by_name(message).signals:
+        lo = -(1 << (sig.length - 1)) if sig.is_signed else 0
+        out[sig.name] = (sig.is_float, lo, (1 << (sig.length - (1 if sig.is_signed else 0))) - 1)
     return out
 
 
@@ -414,9 +426,10 @@ def encode(frame: Frame, fd: bool = False) -> tuple[int, bytes]:
     except KeyError as e:
         raise ParameterError(frame.message, e.args[0], "a signal of the message") from None
     try:
-        return message.frame_id, bytes(message.encode(signals, scaling=False))
-    except cantools.database.EncodeError as e:  # e.g. signals not matching the DRIVE_INFO page
-        raise ParameterError(frame.message, signals, str(e)) from e
+        return message.frame_id, bytes(message.encode(signals, scaling=False, strict=False))  # checked above
+    except (cantools.database.EncodeError, KeyError) as e:  # e.g. signals not matching the DRIVE_INFO page
+        why = str(e) if isinstance(e, cantools.database.EncodeError) else f"the signals lack {e.args[0]!r}"
+        raise ParameterError(frame.message, signals, why) from e
 
 
 def injection_frames(channel: Channel, seq: int, counts: np.ndarray, fd: bool = False) -> list[tuple[int, bytes]]:

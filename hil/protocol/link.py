@@ -2,9 +2,10 @@
 
 Configuration is layered as python-can's own: its config file and ``CAN_*``
 environment variables (``can.util.load_config``) < a link URL < explicit
-keyword arguments. URLs: ``socketcand://HOST:PORT[/CHANNEL]`` (python-can's
-``socketcand`` interface, for kernels without SocketCAN) and
-``socketcan://CHANNEL`` (``vcan0``, or ``can0`` on a real adapter).
+keyword arguments. URLs: ``socketcand://HOST:PORT[/CHANNEL][?tcp_tune=0]`` (python-can's
+``socketcand`` interface, for kernels without SocketCAN; ``tcp_tune=0`` lets the
+kernel coalesce small writes, for throughput where latency does not count, as in
+lockstep) and ``socketcan://CHANNEL`` (``vcan0``, or ``can0`` on a real adapter).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from typing import Any
-from urllib.parse import urlparse
+from urllib.parse import parse_qs, urlparse
 
 import can
 
@@ -28,9 +29,15 @@ def bus_config(link: str | None = None, **overrides: Any) -> dict[str, Any]:
         pass
     if link:
         url = urlparse(link)
+        query = parse_qs(url.query, keep_blank_values=True)
+        tune = query.pop("tcp_tune", ["1"])
+        if query or (url.scheme != "socketcand" and url.query):
+            raise ValueError(f"link={link!r}: unknown option {url.query!r} (socketcand:// allows tcp_tune=0|1)")
         if url.scheme == "socketcand":
+            if tune not in (["0"], ["1"]):
+                raise ValueError(f"link={link!r}: tcp_tune={','.join(tune)!r}: allowed 0 or 1")
             cfg.update(interface="socketcand", host=url.hostname or "127.0.0.1", port=url.port or 29536,
-                       channel=url.path.lstrip("/") or "can0", tcp_tune=True)
+                       channel=url.path.lstrip("/") or "can0", tcp_tune=tune == ["1"])
         elif url.scheme == "socketcan":
             cfg.update(interface="socketcan", channel=url.netloc or url.path.lstrip("/"), fd=True)
         else:
