@@ -17,6 +17,7 @@ samples beyond the look-ahead) ramps the injection to zero over one revolution a
 
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import dataclass
 
@@ -70,23 +71,36 @@ class DriveNode:
 
     # ---- frames in -------------------------------------------------------------------------
     def _handle(self, frames: list[tuple[int, bytes, float]]) -> None:
-        for arb, data, t in frames:
+        for t, group in itertools.groupby(frames, key=lambda f: f[2]):  # frames that arrived together
             self.last_rx = t
-            try:
-                msg = codec.decode(arb, data)
-            except codec.FrameError:
-                self._reject()
-                continue
-            if isinstance(msg, codec.InjectionBatch):
+            for msg in codec.decode_many([(arb, data) for arb, data, _ in group]):
+                if isinstance(msg, codec.FrameError):
+                    self._reject()
+                elif isinstance(msg, codec.BatchRun) and msg.channel is not None:
+                    self._injection_run(msg, t)
+                elif isinstance(msg, codec.Heartbeat):
+                    self.last_heartbeat_sample = self.drive.sample
+                elif isinstance(msg, codec.Engage):
+                    self._engage(msg)
+                elif isinstance(msg, codec.InfoRequest):
+                    self.outbox += [codec.encode(p) for p in codec.info_pages(self.drive.info, self.batch)]
+                else:  # a frame of the drive's own kind, from another node
+                    for _ in msg.batches() if isinstance(msg, codec.BatchRun) else [msg]:
+                        self._reject()
+
+    def _injection_run(self, run: codec.BatchRun, t: float) -> None:
+        """A run of injection batches: placed at once where each follows the one before it from the next
+        expected (what :meth:`_injection` gives for each then), else one by one."""
+        e = self.engaged
+        if (e is None or e.ramp_out or run.channel != e.channel or run.counts.shape[1] != self.batch
+                or self.held is not None or not run.follows(self.rx_batch - 1)):
+            for msg in run.batches():
                 self._injection(msg, t)
-            elif isinstance(msg, codec.Heartbeat):
-                self.last_heartbeat_sample = self.drive.sample
-            elif isinstance(msg, codec.Engage):
-                self._engage(msg)
-            elif isinstance(msg, codec.InfoRequest):
-                self.outbox += [codec.encode(p) for p in codec.info_pages(self.drive.info, self.batch)]
-            else:  # a frame of the drive's own kind, from another node
-                self._reject()
+            return
+        lsb = self.drive.info.dac_lsb if e.channel is Channel.DAC else self.drive.info.ref_lsb_track
+        for row in run.counts * lsb:
+            self.inj[self.rx_batch] = (row, t)
+            self.rx_batch += 1
 
     def _injection(self, msg: codec.InjectionBatch, t: float) -> None:
         """Place an injection batch by its 4-bit counter, relative to the next batch expected.

@@ -19,6 +19,7 @@ from abc import ABC, abstractmethod
 import can
 
 Frame = tuple[int, bytes]
+_BYTE = {f"{i:{w}x}".encode(): i for i in range(256) for w in ("", "02")}  # a data byte's hex digits (1 or 2)
 _SEND = re.compile(rb"<\s*send\s+([0-9A-Fa-f]{1,8})\s+([0-9A-Fa-f]{1,2})((?:\s+[0-9A-Fa-f]{1,2})*)\s*>")
 
 
@@ -128,7 +129,7 @@ class SocketcandServer(Port):
             return
         t = time.time()
         stamp = f"{int(t)}.{int(t * 1e6) % 1000000:06d}"
-        text = "".join(f"< frame {i:03X} {stamp} {d.hex().upper()} >" for i, d in frames).encode()
+        text = "".join([f"< frame {i:03X} {stamp} {d.hex().upper()} >" for i, d in frames]).encode()
         for c in list(clients):
             self._write(c, text)
 
@@ -164,6 +165,7 @@ class SocketcandServer(Port):
                 continue
             try:
                 chunk = s.recv(65536)
+                s.setsockopt(socket.IPPROTO_TCP, socket.TCP_QUICKACK, 1)  # ack now: a client's Nagle never waits
             except (BlockingIOError, InterruptedError):
                 continue
             except OSError:
@@ -192,11 +194,11 @@ class SocketcandServer(Port):
                 self._write(c, b"< ok >")
                 c.stage, c.since = "wait", time.perf_counter()
             elif (m := _SEND.fullmatch(msg)) is not None:
-                data = bytes(int(x, 16) for x in m.group(3).split())
+                data = m.group(3).lower().split()
                 if len(data) != int(m.group(2), 16):
                     self.malformed += 1
                     continue
-                frames.append((int(m.group(1), 16), data))
+                frames.append((int(m.group(1), 16), bytes(map(_BYTE.__getitem__, data))))
             else:
                 self.malformed += 1
         return frames

@@ -240,6 +240,47 @@ def test_encode_rejects_bad_fields(frame, field):
     assert err.value.field == field
 
 
+_BATCH_IDS = [codec.database().get_message_by_name(n).frame_id for n in BATCH_MESSAGES]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.one_of(
+    st.tuples(st.sampled_from(_BATCH_IDS), st.binary(min_size=8, max_size=8)),  # runs, some reserved counts
+    st.tuples(st.sampled_from(_BATCH_IDS), st.binary(min_size=64, max_size=64)),
+    st.tuples(st.sampled_from(KNOWN_IDS), st.binary(max_size=64)),
+    st.tuples(st.integers(-1, 0x800), st.binary(max_size=8))), max_size=60))
+def test_decode_many_is_decode_of_each_frame(frames):
+    """decode_many against decode frame by frame (the reference): the same frames in the same order, batch
+    runs unrolled, and each invalid frame as the FrameError decode raises for it."""
+    got = []
+    for f in codec.decode_many(frames):
+        got += f.batches() if isinstance(f, codec.BatchRun) else [f]
+    expected = []
+    for fid, data in frames:
+        try:
+            expected.append(decode(fid, data))
+        except FrameError as e:
+            expected.append(e)
+    assert len(got) == len(expected)
+    for g, e in zip(got, expected, strict=True):
+        if isinstance(e, FrameError):
+            assert isinstance(g, FrameError) and (g.reason, str(g)) == (e.reason, str(e))
+        else:
+            assert g == e
+            if isinstance(e, PesBatch | InjectionBatch):
+                assert type(g.seq) is int and g.counts.dtype == np.int16
+
+
+def test_decode_many_takes_a_stream_as_one_run_per_id():
+    counts = np.arange(-60, 60, dtype=np.int16)
+    frames = codec.pes_frames(14, counts) + codec.injection_frames(Channel.REF, 3, counts[:40])
+    runs = codec.decode_many(frames)
+    assert [(r.stream, r.seqs.tolist()) for r in runs] == [
+        ("PES", [(14 + i) % 16 for i in range(24)]), ("INJ_REF", list(range(3, 11)))]
+    assert np.array_equal(runs[0].counts.ravel(), counts) and runs[1].channel is Channel.REF
+    assert runs[0].follows(13) and not runs[0].follows(14)
+
+
 def test_fd_flag_selects_the_batch_layout():
     with pytest.raises(ParameterError):
         encode(PesBatch(0, np.zeros(5, int)), fd=True)

@@ -243,3 +243,43 @@ def test_sync_and_status_once_a_revolution_whether_or_not_the_batch_divides_the_
     assert all(s.sample_index % b == 0 and s.sample_index <= s.revolution * sectors < s.sample_index + b
                for s in syncs)
     assert len(statuses) == samples // sectors  # revolutions ended
+
+
+def test_injection_frames_that_arrive_together_are_placed_as_one_by_one(graham):
+    """The drive's shortcut for a run of injection frames (``DriveNode._injection_run``) against each frame
+    through ``_injection`` (the reference): the same batches at the same places, arrival times and counters,
+    over a stream with 3 % each of loss, repeats, corrupted counters and malformed frames, in reads of 1-30."""
+    import random
+
+    rng = random.Random(5)
+    one, runs = _engaged_node(graham, lookahead=40), _engaged_node(graham, lookahead=40)
+    codec = one[1]
+    frames = []
+    for i in range(3000):
+        arb, data = codec.injection_frames(Channel.DAC, i % 16, np.full(5, i % 2000, np.int16))[0]
+        fault = rng.random()
+        if fault < 0.03:
+            continue  # lost
+        if fault < 0.06:
+            frames.append((arb, data))  # repeated
+        if fault < 0.09:
+            arb, data = codec.injection_frames(Channel.DAC, rng.randrange(16), np.full(5, i % 2000, np.int16))[0]
+        if fault < 0.12:
+            frames.append((arb, data[:5] if fault < 0.105 else b"\xff" * 8))  # short, or a reserved count
+        frames.append((arb, data))
+    i = 0
+    while i < len(frames):
+        n, t = rng.randint(1, 30), float(i)
+        runs[0]._handle([(arb, data, t) for arb, data in frames[i:i + n]])
+        for arb, data in frames[i:i + n]:
+            try:
+                one[0]._injection(codec.decode(arb, data), t)
+            except codec.FrameError:
+                one[0]._reject()
+        i += n
+    got, ref = runs[0], one[0]
+    assert sorted(got.inj) == sorted(ref.inj) and len(ref.inj) > 2000
+    assert all(np.array_equal(got.inj[k][0], ref.inj[k][0]) and got.inj[k][1] == ref.inj[k][1] for k in ref.inj)
+    assert (got.rx_batch, got.drive.counters.lost, got.drive.counters.rejected) == (
+        ref.rx_batch, ref.drive.counters.lost, ref.drive.counters.rejected)
+    assert ref.drive.counters.rejected > 100 and ref.drive.counters.lost > 10

@@ -212,3 +212,51 @@ def test_loop_takes_a_late_drive_sync_without_loss_or_repeats(case):
     assert all(k == true for k, true in handed) and loop.counters.pes_lost == 0
     if case == "sync_after_its_batch":
         assert waited == 0  # each batch handed on with its own frame: the late anchor adds no latency
+
+
+def _handed(loop, frames) -> list[tuple[int, int]]:
+    """Every sample ``loop._frame`` hands on, in order, as (sample index, count)."""
+    return [(k + j, int(v)) for f in frames for k, p in loop._frame(f) for j, v in enumerate(p)]
+
+
+@pytest.mark.parametrize("kind", ["loss", "duplicate", "reorder", "corrupt_seq", "late_sync"])
+def test_runs_of_batches_are_placed_as_one_by_one(kind):
+    """What Link.poll gives (consecutive PES frames as one BatchRun, of any length) and the same frames one by
+    one hand on the same samples with the same counters, whatever the faults: the run's shortcut is taken only
+    where it cannot differ (here, an independent reference: the one-by-one path)."""
+    import numpy as np
+
+    from hil.protocol import codec
+
+    rng = random.Random(11)
+    frames = []
+    if kind == "late_sync":  # DRIVE_SYNC and its first two batches repeated three batches late: the anchor
+        for r in range(0, 200, 3):  # moves back, and the repeats follow it in order
+            part = _drive_frames(3)
+            j = part.index(codec.DriveSync(sample_index=120, revolution=1))
+            part[j + 4:j + 4] = part[j:j + 3]
+            frames += [codec.DriveSync(sample_index=f.sample_index + 360 * r, revolution=f.revolution + 3 * r)
+                       if isinstance(f, codec.DriveSync) else codec.PesBatch(f.seq, np.array(f.counts) % 2000)
+                       for f in part]
+    for item in _faulty_stream(kind, 0.02, 4800, seed=3) if kind != "late_sync" else ():
+        if isinstance(item, tuple):
+            frames.append(codec.DriveSync(sample_index=5 * item[1], revolution=item[1] // PER_ANCHOR))
+        else:
+            frames.append(codec.PesBatch(item.seq, np.full(5, item.index % 2000, dtype=np.int16)))
+    grouped, i = [], 0
+    while i < len(frames):  # consecutive batches in runs of 1-30, as reads of a socket split them
+        j, length = i, rng.randint(1, 30)
+        while j < len(frames) and j - i < length and isinstance(frames[j], codec.PesBatch):
+            j += 1
+        if j == i:
+            grouped.append(frames[i])
+            i += 1
+            continue
+        grouped.append(codec.BatchRun("PES", np.array([f.seq for f in frames[i:j]]),
+                                      np.array([f.counts for f in frames[i:j]])))
+        i = j
+    one, runs = _loop_without_link(), _loop_without_link()
+    assert _handed(runs, grouped) == _handed(one, frames)
+    fields = ("pes_batches", "pes_lost", "pes_dropped", "pes_reordered")
+    assert [getattr(runs.counters, k) for k in fields] == [getattr(one.counters, k) for k in fields]
+    assert len(grouped) < 0.25 * len(frames)  # the runs were long: the shortcut was exercised

@@ -24,6 +24,8 @@ import numpy as np
 
 from hil.core import Channel, DriveInfo, ParameterError
 
+from . import packing
+
 DBC_PATH = Path(__file__).with_name("drive.dbc")
 PROTOCOL_VERSION = 1
 COUNT_MAX = 2047  #: largest magnitude of a sample count (symmetric 12-bit range)
@@ -302,10 +304,12 @@ class _BatchLayout:
         seq = message.get_signal_by_name("seq")
         samples = [s for s in message.signals if s is not seq]
         samples.sort(key=lambda s: int(s.name.rsplit("_", 1)[1]))
-        if (any(s.byte_order != "little_endian" for s in message.signals) or seq.is_signed
+        if (any(s.byte_order != "little_endian" or s.length > packing.MAX_WIDTH for s in message.signals)
+                or seq.is_signed
                 or len({(s.length, s.is_signed, s.minimum, s.maximum) for s in samples}) != 1
                 or not samples[0].is_signed):
-            raise RuntimeError(f"{DBC_PATH}: {message.name} is not a little-endian batch of equal samples")
+            raise RuntimeError(f"{DBC_PATH}: {message.name} is not a little-endian batch of equal samples "
+                               f"(each at most {packing.MAX_WIDTH} bits)")
         return cls(message.name, message.frame_id, message.length, seq.start, seq.length,
                    tuple(s.start for s in samples), samples[0].length, int(samples[0].minimum),
                    int(samples[0].maximum))
@@ -314,36 +318,44 @@ class _BatchLayout:
     def batch(self) -> int:
         return len(self.starts)
 
-    def check(self, seq: int, counts: Any, batches: int = 1) -> list[int]:
-        """Validated counts of ``batches`` batches as Python ints (encode side: raises ParameterError)."""
+    def check(self, seq: int, counts: Any, batches: int = 1) -> np.ndarray:
+        """Validated counts of ``batches`` batches, shape ``(batches, B)`` (encode side: raises ParameterError)."""
         arr = np.asarray(counts)
         if arr.shape != (self.batch * batches,) or arr.dtype.kind not in "iu":
             raise ParameterError("counts", f"{arr.dtype} array of shape {arr.shape}",
                                  f"{self.batch * batches} integer counts for {batches} x {self.name}")
-        values = arr.tolist()
-        if values and (min(values) < self.lo or max(values) > self.hi):
-            raise ParameterError("counts", [v for v in values if not self.lo <= v <= self.hi],
+        if arr.size and (arr.min() < self.lo or arr.max() > self.hi):
+            raise ParameterError("counts", [int(v) for v in arr if not self.lo <= v <= self.hi],
                                  f"[{self.lo}, {self.hi}]")
         if not isinstance(seq, int | np.integer) or not 0 <= seq < 1 << self.seq_bits:
             raise ParameterError("seq", seq, f"integer in [0, {(1 << self.seq_bits) - 1}]")
-        return values
+        return arr.astype(np.int64).reshape(batches, self.batch)
 
-    def pack(self, seq: int, values: list[int]) -> bytes:
-        mask = (1 << self.bits) - 1
-        v = int(seq) << self.seq_start
-        for start, c in zip(self.starts, values, strict=True):
-            v |= (c & mask) << start
-        return v.to_bytes(self.length, "little")
+    @functools.cached_property
+    def _fields(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Start bit, width and signedness of each field: the B samples, then the counter."""
+        return (np.array([*self.starts, self.seq_start], dtype=np.int64),
+                np.array([self.bits] * self.batch + [self.seq_bits], dtype=np.int64),
+                np.array([True] * self.batch + [False]))
 
-    def unpack(self, data: bytes) -> tuple[int, np.ndarray]:
-        v = int.from_bytes(data, "little")
-        mask, sign = (1 << self.bits) - 1, 1 << (self.bits - 1)
-        values = [((v >> s) & mask) for s in self.starts]
-        values = [r - ((r & sign) << 1) for r in values]  # sign extension
-        if min(values) < self.lo:
-            raise FrameError("value", f"{self.name} (0x{self.frame_id:03X}): count {min(values)} is reserved "
-                                      f"(valid [{self.lo}, {self.hi}])")
-        return (v >> self.seq_start) & ((1 << self.seq_bits) - 1), np.array(values, dtype=np.int16)
+    def pack(self, seq: int, values: np.ndarray) -> bytes:
+        """Checked counts ``(n, B)`` (:meth:`check`) -> ``n`` payloads back to back, counters from ``seq`` on."""
+        fields = np.empty((values.shape[0], self.batch + 1), dtype=np.int64)
+        fields[:, :-1] = values
+        fields[:, -1] = (seq + np.arange(values.shape[0])) % SEQ_MODULO
+        starts, widths, _ = self._fields
+        return packing.pack(fields, self.length, starts, widths).tobytes()
+
+    def unpack(self, data: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``n`` payloads back to back -> counters ``(n,)``, counts ``(n, B)`` int16, and which rows are valid
+        (a count below the DBC minimum is reserved)."""
+        fields = packing.unpack(np.frombuffer(data, dtype=np.uint8), self.length, *self._fields)
+        counts = fields[:, :-1]
+        return fields[:, -1], counts.astype(np.int16), counts.min(axis=1) >= self.lo
+
+    def reserved(self, counts: np.ndarray) -> FrameError:
+        return FrameError("value", f"{self.name} (0x{self.frame_id:03X}): count {int(counts.min())} is reserved "
+                                   f"(valid [{self.lo}, {self.hi}])")
 
 
 def _layouts() -> dict[tuple[bool, str], _BatchLayout]:
@@ -415,7 +427,7 @@ def encode(frame: Frame, fd: bool = False) -> tuple[int, bytes]:
         if stream is None:
             raise ParameterError("InjectionBatch.channel", frame.channel, "Channel.DAC or Channel.REF")
         lay = _LAYOUT[bool(fd), stream]
-        return lay.frame_id, lay.pack(frame.seq, lay.check(frame.seq, frame.counts))
+        return lay.frame_id, lay.pack(frame.seq, lay.check(frame.seq, frame.counts))  # one batch
     if not isinstance(frame, _Frame):
         raise TypeError(f"not a protocol frame: {frame!r}")
     message = database().get_message_by_name(frame.message)
@@ -450,10 +462,8 @@ def pes_frames(seq: int, counts: np.ndarray, fd: bool = False) -> list[tuple[int
 
 
 def _batch_frames(lay: _BatchLayout, seq: int, counts: np.ndarray) -> list[tuple[int, bytes]]:
-    b = lay.batch
-    values = lay.check(seq, counts, len(counts) // b)
-    return [(lay.frame_id, lay.pack((seq + i) % SEQ_MODULO, values[i * b:(i + 1) * b]))
-            for i in range(len(values) // b)]
+    payloads, n = lay.pack(seq, lay.check(seq, counts, len(counts) // lay.batch)), lay.length
+    return [(lay.frame_id, payloads[i:i + n]) for i in range(0, len(payloads), n)]
 
 
 def decode(arbitration_id: int, data: bytes) -> Frame:
@@ -478,10 +488,10 @@ def decode(arbitration_id: int, data: bytes) -> Frame:
         raise FrameError("length", f"{message.name} (0x{fid:03X}) needs {message.length} bytes, "
                                    f"got {len(data)}")
     if batch:
-        stream, lay = batch
-        seq, counts = lay.unpack(data)
-        return PesBatch(seq, counts) if stream == "PES" else InjectionBatch(
-            Channel.DAC if stream == "INJ_DAC" else Channel.REF, seq, counts)
+        seqs, counts, valid = batch[1].unpack(data)
+        if not valid[0]:
+            raise batch[1].reserved(counts[0])
+        return BatchRun(batch[0], seqs, counts).batches()[0]
     if message is _INFO and data[0] >= INFO_PAGES:
         raise FrameError("value", f"DRIVE_INFO (0x{fid:03X}) page={data[0]}: allowed 0..{INFO_PAGES - 1}")
     try:
@@ -491,7 +501,59 @@ def decode(arbitration_id: int, data: bytes) -> Frame:
     return _FRAME_CLASSES[message.name].from_signals(dict(signals))
 
 
-# ----------------------------------------------------------------------------------- vectorised batches
+def decode_many(frames: list[tuple[int, bytes]]) -> list[Frame | BatchRun | FrameError]:
+    """:func:`decode` of each frame, in order, with consecutive valid batch frames of one id as one
+    :class:`BatchRun` (decoded at once), and each invalid frame as the :class:`FrameError` it raises."""
+    out: list[Frame | BatchRun | FrameError] = []
+    i = 0
+    while i < len(frames):
+        arb, data = frames[i]
+        batch = _BATCH_BY_ID.get(arb) if type(arb) is int else None
+        j = i
+        while batch and j < len(frames) and frames[j][0] == arb and len(frames[j][1]) == batch[1].length:
+            j += 1
+        if j == i:
+            try:
+                out.append(decode(arb, data))
+            except FrameError as exc:
+                out.append(exc)
+            i += 1
+            continue
+        seqs, counts, valid = batch[1].unpack(b"".join([d for _, d in frames[i:j]]))
+        start = 0
+        for bad in [*np.flatnonzero(~valid), valid.size]:
+            if bad > start:
+                out.append(BatchRun(batch[0], seqs[start:bad], counts[start:bad]))
+            if bad < valid.size:
+                out.append(batch[1].reserved(counts[bad]))
+            start = bad + 1
+        i = j
+    return out
+
+
+@dataclass(frozen=True)
+class BatchRun:
+    """Consecutive batch frames of one stream as they arrived (``stream``: ``PES``, ``INJ_DAC`` or
+    ``INJ_REF``): their counters ``seqs`` and counts ``(n, B)``."""
+
+    stream: str
+    seqs: np.ndarray
+    counts: np.ndarray
+
+    @property
+    def channel(self) -> Channel | None:
+        return {"INJ_DAC": Channel.DAC, "INJ_REF": Channel.REF}.get(self.stream)
+
+    def batches(self) -> list[PesBatch | InjectionBatch]:
+        """The run's frames, one by one."""
+        if self.stream == "PES":
+            return [PesBatch(int(q), c) for q, c in zip(self.seqs, self.counts, strict=True)]
+        return [InjectionBatch(self.channel, int(q), c) for q, c in zip(self.seqs, self.counts, strict=True)]
+
+    def follows(self, seq: int) -> bool:
+        """Whether the run's counters go on from ``seq`` one by one (modulo ``SEQ_MODULO``)."""
+        return bool(np.all(self.seqs == (seq + 1 + np.arange(self.seqs.size)) % SEQ_MODULO))
+
 
 
 # -------------------------------------------------------------------------------------- quantisation

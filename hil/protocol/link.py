@@ -105,8 +105,9 @@ class Link:
         self.counters.tx += len(frames)
 
     def poll(self, timeout: float) -> list[Any]:
-        """Decoded frames received within ``timeout`` s (then everything already queued)."""
-        out = []
+        """Decoded frames received within ``timeout`` s (then everything already queued); consecutive batch
+        frames of one stream as one :class:`~hil.protocol.codec.BatchRun`."""
+        raw = []
         msg = self.bus.recv(timeout)
         self.first_stamp = None if msg is None else msg.timestamp
         while msg is not None:
@@ -114,11 +115,14 @@ class Link:
             if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                 self.counters.reject("not_data")
             else:
-                try:
-                    out.append(codec.decode(msg.arbitration_id, bytes(msg.data)))
-                except codec.FrameError as exc:
-                    self.counters.reject(exc.reason)
+                raw.append((msg.arbitration_id, msg.data))
             msg = self.bus.recv(0.0)
+        out = []
+        for f in codec.decode_many(raw):
+            if isinstance(f, codec.FrameError):
+                self.counters.reject(f.reason)
+            else:
+                out.append(f)
         return out
 
     def close(self) -> None:

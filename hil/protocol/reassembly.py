@@ -58,6 +58,16 @@ class Reassembler(Generic[B]):
             self.unplaced, self.placed, self.behind = len(self.chain), out[-1][1], None
         return out
 
+    def feed_in_order(self, seqs: list[int], last: B) -> bool:
+        """A run of batches with counters ``seqs`` (``last`` its last batch), placed at once if each follows
+        the one before it from the last placed, nothing waiting: the state :meth:`feed` leaves after each of
+        them. False: nothing done (feed them one by one)."""
+        if self.last is None or self.unplaced or self.chain or self.doubt or self.behind is not None or any(
+                q != (self.last + 1 + i) % SEQ_MODULO for i, q in enumerate(seqs)):
+            return False
+        self.last, self.placed = seqs[-1], last
+        return True
+
     def _feed(self, f: B) -> list[tuple[int, B]]:
         if any(c.seq == f.seq and _same(c, f) for c in self.chain):
             self.duplicates += 1

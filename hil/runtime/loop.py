@@ -216,9 +216,23 @@ class CompensatorLoop:
             if self.compensator is not None and f.state != codec.DriveState.ENGAGED:
                 raise LinkFault(f"the drive is no longer engaged ({codec.DriveState(f.state).name}): "
                                 "its watchdog tripped or it restarted")
+        elif isinstance(f, codec.BatchRun) and f.stream == "PES" and self.pes_next is not None:
+            return self._place_run(f)
         elif isinstance(f, codec.PesBatch) and self.pes_next is not None:
             return self._place(f)
         return []
+
+    def _place_run(self, run: codec.BatchRun) -> list[tuple[int, np.ndarray]]:
+        """A run of PES batches: at once where each follows the one before it in order (what placing them one
+        by one gives then), else one by one."""
+        seqs, n = run.seqs.tolist(), run.seqs.size
+        if self.pes_next < self.pes_received or not self.pes_order.feed_in_order(
+                seqs, codec.PesBatch(seqs[-1], run.counts[-1])):
+            return [got for f in run.batches() for got in self._place(f)]
+        k = self.pes_next
+        self.pes_next = self.pes_received = k + n * self.batch
+        self.counters.pes_batches += n
+        return [(k, run.counts.ravel())]
 
     def _placed(self, placed: list[tuple[int, codec.PesBatch]]) -> list[tuple[int, np.ndarray]]:
         """``(first_sample, counts)`` of the batches ``placed`` that are accepted."""
