@@ -177,21 +177,24 @@ class DriveNode:
         self.outbox.append(codec.encode(codec.EngageAck(result=3, channel=0, lookahead=0, start_sample=0)))
 
     # ---- one batch ---------------------------------------------------------------------------
-    def _injection_for(self, k: int, due: float | None) -> np.ndarray | None:
-        """Injection values for batch starting at sample ``k`` (None: not engaged yet)."""
-        e = self.engaged
-        if e is None or k < e.start:
-            return None
-        idx = (k - e.start) // self.batch
-        got = self.inj.pop(idx, None)
-        self.engaged_batches += 1
-        if got is not None and (due is None or got[1] <= due):
-            self.on_time += 1
-            e.last = got[0]
-            return got[0]
-        self.drive.counters.late += self.batch
-        self.drive.counters.flags.add("late")
-        return e.last if self.policy == "hold" else np.zeros(self.batch)
+    def _injections_for(self, k: int, count: int, due: float | None) -> np.ndarray:
+        """Injection values for the ``count`` batches from sample ``k`` (engaged, ``k`` at or after its start):
+        each batch's if it arrived by ``due`` (lockstep: None), else late (the policy's values)."""
+        e, b, inj = self.engaged, self.batch, self.inj
+        first = (k - e.start) // b
+        out = []
+        for idx in range(first, first + count):
+            got = inj.pop(idx, None)
+            if got is not None and (due is None or got[1] <= due):
+                self.on_time += 1
+                e.last = got[0]
+                out.append(got[0])
+            else:
+                self.drive.counters.late += b
+                self.drive.counters.flags.add("late")
+                out.append(e.last if self.policy == "hold" else np.zeros(b))
+        self.engaged_batches += count
+        return np.concatenate(out)
 
     def _watchdog_tripped(self, now: float) -> bool:
         e = self.engaged
@@ -214,8 +217,7 @@ class DriveNode:
         elif e is None or k < e.start:
             pes = d.run(b * count)
         else:
-            inj = np.concatenate([self._injection_for(k + i * b, due) for i in range(count)])
-            pes = d.run(b * count, e.channel, inj)
+            pes = d.run(b * count, e.channel, self._injections_for(k, count, due))
         counts, _ = codec.quantise(pes, d.info.pes_lsb_track)
         self.outbox += codec.pes_frames((k // b) % codec.SEQ_MODULO, counts, self.fd)
         if end // n > k // n:  # a revolution ended here: once a revolution, aligned or not

@@ -154,6 +154,7 @@ def _saturate(signals: dict[str, Any], names: tuple[str, ...]) -> dict[str, Any]
 
 
 _FLAG_SIGNALS = tuple((f"flag_{f.name.lower()}", int(f)) for f in StatusFlags)  # DBC signal name, bit
+_ALL_FLAGS = sum(bit for _, bit in _FLAG_SIGNALS)
 
 
 @dataclass(frozen=True)
@@ -169,10 +170,11 @@ class DriveStatus(_Frame):
     clamped: int
 
     def signals(self) -> dict[str, Any]:
-        if not isinstance(self.flags, int) or self.flags & ~sum(StatusFlags):
+        flags = int(self.flags) if isinstance(self.flags, int) else -1
+        if flags < 0 or flags & ~_ALL_FLAGS:
             raise ParameterError("DriveStatus.flags", self.flags, "StatusFlags (bits 0..5)")
         s = {"state": self.state, "late": self.late, "lost": self.lost, "clamped": self.clamped}
-        s.update({name: int(self.flags & bit != 0) for name, bit in _FLAG_SIGNALS})
+        s.update({name: int(flags & bit != 0) for name, bit in _FLAG_SIGNALS})
         return _saturate(s, self.counters)
 
     @classmethod
@@ -569,10 +571,12 @@ def quantise(values: np.ndarray, lsb: float) -> tuple[np.ndarray, int]:
     v = np.asarray(values, dtype=float)
     if not np.all(np.isfinite(v)):
         raise ValueError(f"quantise: {np.count_nonzero(~np.isfinite(v))} non-finite values")
-    with np.errstate(over="ignore"):
-        counts = np.rint(v / lsb)
+    counts = np.rint(np.clip(v, -_BEYOND * lsb, _BEYOND * lsb) / lsb)  # clipped first: the quotient is finite
     clipped = int(np.count_nonzero(np.abs(counts) > COUNT_MAX))
     return np.clip(counts, -COUNT_MAX, COUNT_MAX).astype(np.int16), clipped
+
+
+_BEYOND = COUNT_MAX + 1  # a value clipped here still rounds beyond COUNT_MAX
 
 
 # ---------------------------------------------------------------------------------------- DRIVE_INFO

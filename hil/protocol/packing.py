@@ -1,7 +1,7 @@
-"""Little-endian bit fields of batch payloads, many frames a call (compiled: a revolution's frames in one go).
+"""Little-endian bit fields of CAN payloads, many frames a call (compiled: a revolution's frames in one go).
 
-A batch frame's fields (its B samples, then its counter) are each at most 25 bits, so each lies in the four
-bytes from its first: read and written through that window. Signed fields are two's complement.
+Each field is at most 57 bits, so it lies in the eight bytes from its first: read and written through that
+window. Signed fields are two's complement.
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-MAX_WIDTH = 25  #: the widest field a four-byte window holds at any bit offset
+MAX_WIDTH = 57  #: the widest field an eight-byte window holds at any bit offset
 
 
 @numba.njit(cache=True)
@@ -22,7 +22,7 @@ def unpack(data: np.ndarray, length: int, starts: np.ndarray, widths: np.ndarray
         for f in range(nf):
             first = starts[f] >> 3
             window = 0
-            for k in range(min(4, length - first)):
+            for k in range(min(8, length - first)):
                 window |= np.int64(data[base + first + k]) << (8 * k)
             value = (window >> (starts[f] & 7)) & ((1 << widths[f]) - 1)
             if signed[f] and value >> (widths[f] - 1):
@@ -41,6 +41,6 @@ def pack(fields: np.ndarray, length: int, starts: np.ndarray, widths: np.ndarray
         for f in range(nf):
             first = starts[f] >> 3
             window = (fields[r, f] & ((1 << widths[f]) - 1)) << (starts[f] & 7)
-            for k in range(min(4, length - first)):
+            for k in range(min(8, length - first)):
                 out[base + first + k] |= np.uint8((window >> (8 * k)) & 0xFF)
     return out
