@@ -31,12 +31,11 @@ from dataclasses import dataclass, field, fields
 from hil.core import ParameterError
 from hil.protocol import codec
 
-from .ports import read_chunk, split_messages
+from .ports import SEND, read_chunk, split_messages
 
 UP, DOWN = "up", "down"
 KINDS = ("loss", "duplicate", "reorder", "corrupt_seq", "corrupt_length", "corrupt_id", "stall")
 REORDER_WAIT_S = 0.005  #: a held frame goes out alone when no other frame follows within this
-_SEND = re.compile(rb"<\s*send\s+([0-9A-Fa-f]{1,8})\s+([0-9A-Fa-f]{1,2})((?:\s+[0-9A-Fa-f]{1,2})*)\s*>")
 _FRAME = re.compile(rb"<\s*frame\s+([0-9A-Fa-f]{1,8})\s+(\S+)\s+([0-9A-Fa-f]*)\s*>")
 _BATCH_IDS = frozenset(i for fd in (False, True) for i in (codec.layout(fd)[1], *codec.layout(fd)[2].values()))
 _UNUSED_IDS = tuple(sorted(set(range(0x800)) - {m.frame_id for m in codec.database().messages}))
@@ -346,7 +345,7 @@ class FaultProxy:
 
 def _parse(direction: str, msg: bytes) -> Frame | None:
     if direction == UP:
-        m = _SEND.fullmatch(msg)
+        m = SEND.fullmatch(msg)
         if m is None:
             return None
         data = bytes(int(x, 16) for x in m.group(3).split())

@@ -20,7 +20,10 @@ import can
 
 Frame = tuple[int, bytes]
 _BYTE = {f"{i:{w}x}".encode(): i for i in range(256) for w in ("", "02")}  # a data byte's hex digits (1 or 2)
-_SEND = re.compile(rb"<\s*send\s+([0-9A-Fa-f]{1,8})\s+([0-9A-Fa-f]{1,2})((?:\s+[0-9A-Fa-f]{1,2})*)\s*>")
+#: a socketcand ``send`` message: id, length and data bytes (hex)
+SEND = re.compile(rb"<\s*send\s+([0-9A-Fa-f]{1,8})\s+([0-9A-Fa-f]{1,2})((?:\s+[0-9A-Fa-f]{1,2})*)\s*>")
+#: a socketcand message, from a ``<`` to the first ``>`` after it (a well-formed ``send``: its groups set)
+_MESSAGE = re.compile(SEND.pattern + rb"|<[^>]*>")
 
 
 class Port(ABC):
@@ -57,16 +60,18 @@ def split_messages(buf: bytes, limit: int = 4096) -> tuple[list[bytes], bytes, b
     """The complete ``< ... >`` socketcand messages in ``buf``, the rest (kept for more data), and
     whether an unterminated message ran past ``limit`` bytes (garbage: discarded). Text outside
     messages is discarded."""
-    messages: list[bytes] = []
-    while True:
-        start = buf.find(b"<")
-        end = buf.find(b">", start + 1)
-        if start < 0:
-            return messages, b"", False
-        if end < 0:
-            return (messages, b"", True) if len(buf) - start > limit else (messages, buf, False)
-        messages.append(buf[start:end + 1])
-        buf = buf[end + 1:]
+    found, rest, overflow = _messages(buf, limit)
+    return [m.group() for m in found], rest, overflow
+
+
+def _messages(buf: bytes, limit: int) -> tuple[list[re.Match], bytes, bool]:
+    """:func:`split_messages` as matches of ``_MESSAGE``: a ``send`` message's fields are its groups."""
+    found = list(_MESSAGE.finditer(buf))
+    tail = buf[found[-1].end():] if found else buf
+    start = tail.find(b"<")
+    if start < 0:
+        return found, b"", False
+    return (found, b"", True) if len(tail) - start > limit else (found, tail, False)
 
 
 class _Client:
@@ -184,21 +189,22 @@ class SocketcandServer(Port):
 
     def _parse(self, c: _Client) -> list[Frame]:
         frames: list[Frame] = []
-        messages, c.buf, overflow = split_messages(c.buf)
+        found, c.buf, overflow = _messages(c.buf, 4096)
         self.malformed += overflow
-        for msg in messages:
-            if c.stage == "open" and msg.startswith(b"< open"):
-                self._write(c, b"< ok >")
-                c.stage = "rawmode"
-            elif c.stage == "rawmode" and msg.startswith(b"< rawmode"):
-                self._write(c, b"< ok >")
-                c.stage, c.since = "wait", time.perf_counter()
-            elif (m := _SEND.fullmatch(msg)) is not None:
-                data = m.group(3).lower().split()
-                if len(data) != int(m.group(2), 16):
+        for m in found:
+            arb, dlc, data = m.groups()
+            if arb is not None:
+                data = data.lower().split()
+                if len(data) != int(dlc, 16):
                     self.malformed += 1
                     continue
-                frames.append((int(m.group(1), 16), bytes(map(_BYTE.__getitem__, data))))
+                frames.append((int(arb, 16), bytes(map(_BYTE.__getitem__, data))))
+            elif c.stage == "open" and m.group().startswith(b"< open"):
+                self._write(c, b"< ok >")
+                c.stage = "rawmode"
+            elif c.stage == "rawmode" and m.group().startswith(b"< rawmode"):
+                self._write(c, b"< ok >")
+                c.stage, c.since = "wait", time.perf_counter()
             else:
                 self.malformed += 1
         return frames

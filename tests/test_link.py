@@ -6,6 +6,8 @@ from urllib.parse import urlparse
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from firmware_sim.drive import EmulatedDrive
 from hil.algorithms.base import Compensator, Injection, ZeroInjection
@@ -208,6 +210,30 @@ def test_socketcand_messages_are_split_and_runaway_garbage_dropped():
     assert split_messages(b"junk< a >< frame 1 >< b") == ([b"< a >", b"< frame 1 >"], b"< b", False)
     assert split_messages(b"no message") == ([], b"", False)
     assert split_messages(b"< " + b"x" * 5000, limit=4096) == ([], b"", True)
+
+
+def _split_reference(buf: bytes, limit: int) -> tuple[list[bytes], bytes, bool]:
+    """socketcand framing written out: from each ``<`` to the first ``>`` after it (the test's oracle)."""
+    messages = []
+    while True:
+        start = buf.find(b"<")
+        end = buf.find(b">", start + 1)
+        if start < 0:
+            return messages, b"", False
+        if end < 0:
+            return (messages, b"", True) if len(buf) - start > limit else (messages, buf, False)
+        messages.append(buf[start:end + 1])
+        buf = buf[end + 1:]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.sampled_from([b"<", b">", b" ", b"< send 110 8 1 2 3 4 5 6 7 8 >", b"< send 1 1 ff", b"x",
+                                 b"< open can0 >", b"send", b"< frame 1 >"]), max_size=40), st.integers(1, 40))
+def test_socketcand_framing_is_the_reference_s(parts, limit):
+    from firmware_sim.ports import split_messages
+
+    buf = b"".join(parts)
+    assert split_messages(buf, limit) == _split_reference(buf, limit)
 
 
 def test_drive_status_counters_wrap_and_are_differenced():
