@@ -152,6 +152,11 @@ class SocketcandServer(Port):
             self._drop(c)
 
     def recv(self, timeout: float) -> list[tuple[int, bytes, float]]:
+        # About to wait for a client: ack what it sends at once, so that its Nagle (a lockstep client's
+        # tcp_tune=0) never holds a write for a delayed ack. While busy, acks ride on the frames sent back.
+        if timeout > 0:
+            for c in self.clients:
+                c.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_QUICKACK, 1)
         socks = [self.listener] + [c.sock for c in self.clients]
         backlog = [c.sock for c in self.clients if c.out]
         ready, writable, _ = select.select(socks, backlog, [], max(timeout, 0.0))
@@ -170,7 +175,6 @@ class SocketcandServer(Port):
                 continue
             try:
                 chunk = s.recv(65536)
-                s.setsockopt(socket.IPPROTO_TCP, socket.TCP_QUICKACK, 1)  # ack now: a client's Nagle never waits
             except (BlockingIOError, InterruptedError):
                 continue
             except OSError:
