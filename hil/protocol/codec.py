@@ -334,26 +334,19 @@ class _BatchLayout:
         return arr.astype(np.int64).reshape(batches, self.batch)
 
     @functools.cached_property
-    def _fields(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Start bit, width and signedness of each field: the B samples, then the counter."""
-        return (np.array([*self.starts, self.seq_start], dtype=np.int64),
-                np.array([self.bits] * self.batch + [self.seq_bits], dtype=np.int64),
-                np.array([True] * self.batch + [False]))
+    def _starts(self) -> np.ndarray:
+        return np.array(self.starts, dtype=np.int64)
 
     def pack(self, seq: int, values: np.ndarray) -> bytes:
         """Checked counts ``(n, B)`` (:meth:`check`) -> ``n`` payloads back to back, counters from ``seq`` on."""
-        fields = np.empty((values.shape[0], self.batch + 1), dtype=np.int64)
-        fields[:, :-1] = values
-        fields[:, -1] = (seq + np.arange(values.shape[0])) % SEQ_MODULO
-        starts, widths, _ = self._fields
-        return packing.pack(fields, self.length, starts, widths).tobytes()
+        return packing.pack(values, seq, SEQ_MODULO, self.length, self._starts, self.bits, self.seq_start,
+                            self.seq_bits).tobytes()
 
     def unpack(self, data: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``n`` payloads back to back -> counters ``(n,)``, counts ``(n, B)`` int16, and which rows are valid
         (a count below the DBC minimum is reserved)."""
-        fields = packing.unpack(np.frombuffer(data, dtype=np.uint8), self.length, *self._fields)
-        counts = fields[:, :-1]
-        return fields[:, -1], counts.astype(np.int16), counts.min(axis=1) >= self.lo
+        return packing.unpack(np.frombuffer(data, dtype=np.uint8), self.length, self._starts, self.bits,
+                              self.seq_start, self.seq_bits, self.lo)
 
     def reserved(self, counts: np.ndarray) -> FrameError:
         return FrameError("value", f"{self.name} (0x{self.frame_id:03X}): count {int(counts.min())} is reserved "
@@ -507,12 +500,12 @@ def decode_many(frames: list[tuple[int, bytes]]) -> list[Frame | BatchRun | Fram
     """:func:`decode` of each frame, in order, with consecutive valid batch frames of one id as one
     :class:`BatchRun` (decoded at once), and each invalid frame as the :class:`FrameError` it raises."""
     out: list[Frame | BatchRun | FrameError] = []
-    i = 0
-    while i < len(frames):
+    i, n = 0, len(frames)
+    while i < n:
         arb, data = frames[i]
         batch = _BATCH_BY_ID.get(arb) if type(arb) is int else None
-        j = i
-        while batch and j < len(frames) and frames[j][0] == arb and len(frames[j][1]) == batch[1].length:
+        j, length = i, batch[1].length if batch else -1
+        while j < n and frames[j][0] == arb and len(frames[j][1]) == length:
             j += 1
         if j == i:
             try:
@@ -522,14 +515,16 @@ def decode_many(frames: list[tuple[int, bytes]]) -> list[Frame | BatchRun | Fram
             i += 1
             continue
         seqs, counts, valid = batch[1].unpack(b"".join([d for _, d in frames[i:j]]))
-        start = 0
+        i, start = j, 0
+        if valid.all():
+            out.append(BatchRun(batch[0], seqs, counts))
+            continue
         for bad in [*np.flatnonzero(~valid), valid.size]:
             if bad > start:
                 out.append(BatchRun(batch[0], seqs[start:bad], counts[start:bad]))
             if bad < valid.size:
                 out.append(batch[1].reserved(counts[bad]))
             start = bad + 1
-        i = j
     return out
 
 

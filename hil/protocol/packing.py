@@ -1,7 +1,8 @@
-"""Little-endian bit fields of CAN payloads, many frames a call (compiled: a revolution's frames in one go).
+"""Batch payloads, many frames a call (compiled: a revolution's frames in one go).
 
-Each field is at most 57 bits, so it lies in the eight bytes from its first: read and written through that
-window. Signed fields are two's complement.
+A batch frame holds B signed samples of ``bits`` each and an unsigned counter, little-endian bit fields at
+their DBC start bits. Each field is at most 57 bits, so it lies in the eight bytes from its first: read and
+written through that window, two's complement for the samples.
 """
 
 from __future__ import annotations
@@ -13,34 +14,50 @@ MAX_WIDTH = 57  #: the widest field an eight-byte window holds at any bit offset
 
 
 @numba.njit(cache=True)
-def unpack(data: np.ndarray, length: int, starts: np.ndarray, widths: np.ndarray, signed: np.ndarray) -> np.ndarray:
-    """Payloads ``data`` (uint8, ``n * length``) -> fields ``(n, F)`` (int64)."""
-    n, nf = data.size // length, starts.size
-    out = np.empty((n, nf), dtype=np.int64)
-    for r in range(n):
-        base = r * length
-        for f in range(nf):
-            first = starts[f] >> 3
-            window = 0
-            for k in range(min(8, length - first)):
-                window |= np.int64(data[base + first + k]) << (8 * k)
-            value = (window >> (starts[f] & 7)) & ((1 << widths[f]) - 1)
-            if signed[f] and value >> (widths[f] - 1):
-                value -= 1 << widths[f]
-            out[r, f] = value
-    return out
+def _field(data: np.ndarray, base: int, length: int, start: int, width: int) -> int:
+    first = start >> 3
+    window = 0
+    for k in range(min(8, length - first)):
+        window |= np.int64(data[base + first + k]) << (8 * k)
+    return (window >> (start & 7)) & ((1 << width) - 1)
 
 
 @numba.njit(cache=True)
-def pack(fields: np.ndarray, length: int, starts: np.ndarray, widths: np.ndarray) -> np.ndarray:
-    """Fields ``(n, F)`` (in range: checked by the caller) -> payloads (uint8, ``n * length``)."""
-    n, nf = fields.shape
+def _put(out: np.ndarray, base: int, length: int, start: int, width: int, value: int) -> None:
+    first = start >> 3
+    window = (value & ((1 << width) - 1)) << (start & 7)
+    for k in range(min(8, length - first)):
+        out[base + first + k] |= np.uint8((window >> (8 * k)) & 0xFF)
+
+
+@numba.njit(cache=True)
+def unpack(data: np.ndarray, length: int, starts: np.ndarray, bits: int, seq_start: int, seq_bits: int,
+           lo: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Payloads ``data`` (uint8, ``n * length``) -> counters ``(n,)``, samples ``(n, B)`` int16, and which
+    frames hold no sample below ``lo`` (a reserved count)."""
+    n = data.size // length
+    seqs, counts, valid = np.empty(n, np.int64), np.empty((n, starts.size), np.int16), np.ones(n, np.bool_)
+    for r in range(n):
+        base = r * length
+        seqs[r] = _field(data, base, length, seq_start, seq_bits)
+        for f in range(starts.size):
+            value = _field(data, base, length, starts[f], bits)
+            if value >> (bits - 1):
+                value -= 1 << bits
+            valid[r] &= value >= lo
+            counts[r, f] = value
+    return seqs, counts, valid
+
+
+@numba.njit(cache=True)
+def pack(counts: np.ndarray, seq: int, seq_modulo: int, length: int, starts: np.ndarray, bits: int,
+         seq_start: int, seq_bits: int) -> np.ndarray:
+    """Samples ``(n, B)`` (in range: checked by the caller), counters from ``seq`` on -> payloads (uint8)."""
+    n = counts.shape[0]
     out = np.zeros(n * length, dtype=np.uint8)
     for r in range(n):
         base = r * length
-        for f in range(nf):
-            first = starts[f] >> 3
-            window = (fields[r, f] & ((1 << widths[f]) - 1)) << (starts[f] & 7)
-            for k in range(min(8, length - first)):
-                out[base + first + k] |= np.uint8((window >> (8 * k)) & 0xFF)
+        _put(out, base, length, seq_start, seq_bits, (seq + r) % seq_modulo)
+        for f in range(starts.size):
+            _put(out, base, length, starts[f], bits, counts[r, f])
     return out
