@@ -68,6 +68,7 @@ class DriveNode:
         self.t0 = time.perf_counter()
         self.on_time = 0
         self.engaged_batches = 0
+        self._status: tuple[codec.DriveStatus | None, tuple[int, bytes]] = (None, (0, b""))  # the last sent
 
     # ---- frames in -------------------------------------------------------------------------
     def _handle(self, frames: list[tuple[int, bytes, float]]) -> None:
@@ -221,7 +222,10 @@ class DriveNode:
         counts, _ = codec.quantise(pes, d.info.pes_lsb_track)
         self.outbox += codec.pes_frames((k // b) % codec.SEQ_MODULO, counts, self.fd)
         if end // n > k // n:  # a revolution ended here: once a revolution, aligned or not
-            self.outbox.append(codec.encode(self.status()))
+            status = self.status()
+            if status != self._status[0]:  # encoded again only when it changed
+                self._status = (status, codec.encode(status))
+            self.outbox.append(self._status[1])
             d.counters.flags.clear()
 
     def status(self) -> codec.DriveStatus:
