@@ -238,9 +238,10 @@ class BusPort(Port):
             if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                 self.malformed += 1
             else:
-                out.append((msg.arbitration_id, bytes(msg.data), time.perf_counter()))
+                out.append((msg.arbitration_id, bytes(msg.data)))
             msg = self.bus.recv(0.0)
-        return out
+        now = time.perf_counter()  # when the last arrived, for all: one run of batches (late, never early)
+        return [(i, d, now) for i, d in out]
 
     def close(self) -> None:
         self.bus.shutdown()

@@ -283,3 +283,29 @@ def test_injection_frames_that_arrive_together_are_placed_as_one_by_one(graham):
     assert (got.rx_batch, got.drive.counters.lost, got.drive.counters.rejected) == (
         ref.rx_batch, ref.drive.counters.lost, ref.drive.counters.rejected)
     assert ref.drive.counters.rejected > 100 and ref.drive.counters.lost > 10
+
+
+def test_bus_port_gives_what_one_read_drained_one_arrival_time():
+    """The drive's python-can port (SocketCAN where the kernel has it; python-can's in-process virtual bus
+    here): data frames in order, each with the time the read ended (so a run of them is placed at once, and
+    none looks earlier than it arrived); error and remote frames are counted as malformed."""
+    import time
+
+    import can
+
+    from firmware_sim.ports import BusPort
+
+    with can.Bus(interface="virtual", channel="hil-test-busport") as sender:
+        port = BusPort(can.Bus(interface="virtual", channel="hil-test-busport"))
+        try:
+            before = time.perf_counter()
+            for i in range(5):
+                sender.send(can.Message(arbitration_id=0x110, data=bytes([i] * 8), is_extended_id=False))
+            sender.send(can.Message(arbitration_id=0x110, is_error_frame=True, is_extended_id=False))
+            sender.send(can.Message(arbitration_id=0x110, is_remote_frame=True, is_extended_id=False))
+            got = port.recv(1.0)
+        finally:
+            port.close()
+    assert [(i, d) for i, d, _ in got] == [(0x110, bytes([k] * 8)) for k in range(5)]
+    assert len({t for _, _, t in got}) == 1 and got[0][2] >= before
+    assert port.malformed == 2
