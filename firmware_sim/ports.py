@@ -20,6 +20,7 @@ import can
 
 Frame = tuple[int, bytes]
 _BYTE = {f"{i:{w}x}".encode(): i for i in range(256) for w in ("", "02")}  # a data byte's hex digits (1 or 2)
+_QUICKACK = getattr(socket, "TCP_QUICKACK", None)  # Linux only
 #: a socketcand ``send`` message: id, length and data bytes (hex)
 SEND = re.compile(rb"<\s*send\s+([0-9A-Fa-f]{1,8})\s+([0-9A-Fa-f]{1,2})((?:\s+[0-9A-Fa-f]{1,2})*)\s*>")
 #: a socketcand message, from a ``<`` to the first ``>`` after it (a well-formed ``send``: its groups set)
@@ -66,7 +67,7 @@ def split_messages(buf: bytes, limit: int = 4096) -> tuple[list[bytes], bytes, b
 
 def _messages(buf: bytes, limit: int) -> tuple[list[re.Match], bytes, bool]:
     """:func:`split_messages` as matches of ``_MESSAGE``: a ``send`` message's fields are its groups."""
-    found = list(_MESSAGE.finditer(buf))
+    found = list(_MESSAGE.finditer(buf, 0, buf.rfind(b">") + 1))  # each "<" in there ends: linear
     tail = buf[found[-1].end():] if found else buf
     start = tail.find(b"<")
     if start < 0:
@@ -154,9 +155,9 @@ class SocketcandServer(Port):
     def recv(self, timeout: float) -> list[tuple[int, bytes, float]]:
         # About to wait for a client: ack what it sends at once, so that its Nagle (a lockstep client's
         # tcp_tune=0) never holds a write for a delayed ack. While busy, acks ride on the frames sent back.
-        if timeout > 0:
+        if timeout > 0 and _QUICKACK is not None:
             for c in self.clients:
-                c.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_QUICKACK, 1)
+                c.sock.setsockopt(socket.IPPROTO_TCP, _QUICKACK, 1)
         socks = [self.listener] + [c.sock for c in self.clients]
         backlog = [c.sock for c in self.clients if c.out]
         ready, writable, _ = select.select(socks, backlog, [], max(timeout, 0.0))

@@ -94,17 +94,17 @@ def _check_link(link: str | None) -> None:
         raise UsageError("--link", link, LINK_ALLOWED, f"unknown scheme {url.scheme!r}" if url.scheme else
                          "no scheme")
     try:
-        bus_config(link)
+        port = url.port
     except ValueError as exc:
-        raise UsageError("--link", link, LINK_ALLOWED, str(exc).split(": ", 1)[-1]) from None
+        raise UsageError("--link", link, LINK_ALLOWED, str(exc)) from None
+    try:
+        bus_config(link)  # its options
+    except ValueError as exc:
+        raise UsageError("--link", link, LINK_ALLOWED, str(exc).removeprefix(f"link={link!r}: ")) from None
     if url.scheme == "socketcan":
         if not (url.netloc or url.path.lstrip("/")):
             raise UsageError("--link", link, LINK_ALLOWED, "no channel")
         return
-    try:
-        port = url.port
-    except ValueError as exc:
-        raise UsageError("--link", link, LINK_ALLOWED, str(exc)) from None
     if port is None:
         raise UsageError("--link", link, LINK_ALLOWED, "no port")
     why = _tcp_probe(url.hostname or "127.0.0.1", port)

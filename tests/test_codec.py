@@ -247,7 +247,11 @@ _BATCH_IDS = [codec.database().get_message_by_name(n).frame_id for n in BATCH_ME
 @given(st.lists(st.one_of(
     st.tuples(st.sampled_from(_BATCH_IDS), st.binary(min_size=8, max_size=8)),  # runs, some reserved counts
     st.tuples(st.sampled_from(_BATCH_IDS), st.binary(min_size=64, max_size=64)),
+    st.tuples(st.sampled_from(_BATCH_IDS), st.binary(min_size=8, max_size=8).map(bytearray)),
     st.tuples(st.sampled_from(KNOWN_IDS), st.binary(max_size=64)),
+    st.tuples(st.sampled_from([256.0, np.int64(256)]), st.binary(min_size=8, max_size=8)),
+    st.tuples(st.sampled_from(_BATCH_IDS), st.sampled_from(["view", "list"]).map(
+        lambda kind: memoryview(np.zeros(2, np.int32)) if kind == "view" else list(range(8)))),  # len 8, not bytes
     st.tuples(st.integers(-1, 0x800), st.binary(max_size=8))), max_size=60))
 def test_decode_many_is_decode_of_each_frame(frames):
     """decode_many against decode frame by frame (the reference): the same frames in the same order, batch
@@ -269,6 +273,19 @@ def test_decode_many_is_decode_of_each_frame(frames):
             assert g == e
             if isinstance(e, PesBatch | InjectionBatch):
                 assert type(g.seq) is int and g.counts.dtype == np.int16
+
+
+def test_encode_takes_exactly_the_signals_of_the_message():
+    """cantools' own check for a multiplexed message (a DRIVE_INFO page), ours for the others."""
+    pages = info_pages(INFO, 5)
+    with pytest.raises(ParameterError, match="fs_hz"):
+        encode(DriveInfoPage(0, {**pages[0].values, **pages[1].values}))
+    message = codec.database().get_message_by_name("COMP_HEARTBEAT")
+    signals = Heartbeat(state=1, counter=2, late=0, lost=0, errors=0).signals()
+    with pytest.raises(ParameterError, match="spare"):
+        codec._checked(message, {**signals, "spare": 1})
+    with pytest.raises(ParameterError, match="counter"):
+        codec._checked(message, {k: v for k, v in signals.items() if k != "counter"})
 
 
 def test_decode_many_takes_a_stream_as_one_run_per_id():

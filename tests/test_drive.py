@@ -264,9 +264,12 @@ def test_injection_frames_that_arrive_together_are_placed_as_one_by_one(graham):
             frames.append((arb, data))  # repeated
         if fault < 0.09:
             arb, data = codec.injection_frames(Channel.DAC, rng.randrange(16), np.full(5, i % 2000, np.int16))[0]
-        if fault < 0.12:
-            frames.append((arb, data[:5] if fault < 0.105 else b"\xff" * 8))  # short, or a reserved count
+        if fault < 0.12:  # short, or sample 0 (bits 4-15) at the reserved count 0x800
+            reserved = (int.from_bytes(data, "little") & ~(0xFFF << 4) | 0x800 << 4).to_bytes(8, "little")
+            frames.append((arb, data[:5] if fault < 0.105 else reserved))
         frames.append((arb, data))
+    one_by_one = []  # the batches the run node took one by one: the shortcut must have taken the rest
+    runs[0]._injection = lambda msg, t, place=runs[0]._injection: one_by_one.append(msg) or place(msg, t)
     i = 0
     while i < len(frames):
         n, t = rng.randint(1, 30), float(i)
@@ -283,6 +286,8 @@ def test_injection_frames_that_arrive_together_are_placed_as_one_by_one(graham):
     assert (got.rx_batch, got.drive.counters.lost, got.drive.counters.rejected) == (
         ref.rx_batch, ref.drive.counters.lost, ref.drive.counters.rejected)
     assert ref.drive.counters.rejected > 100 and ref.drive.counters.lost > 10
+    assert len(one_by_one) < 0.7 * len(frames)  # the shortcut took the rest (measured: 43 % of the frames)
+    assert sum(len(d) == 8 and int.from_bytes(d, "little") >> 4 & 0xFFF == 0x800 for _, d in frames) > 10
 
 
 def test_bus_port_gives_what_one_read_drained_one_arrival_time():

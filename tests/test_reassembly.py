@@ -256,7 +256,11 @@ def test_runs_of_batches_are_placed_as_one_by_one(kind):
                                       np.array([f.counts for f in frames[i:j]])))
         i = j
     one, runs = _loop_without_link(), _loop_without_link()
+    taken = []  # the runs the shortcut placed
+    feed = runs.pes_order.feed_in_order
+    runs.pes_order.feed_in_order = lambda seqs, last: feed(seqs, last) and not taken.append(len(seqs))
     assert _handed(runs, grouped) == _handed(one, frames)
+    assert sum(taken) > 0.3 * len(frames)  # the shortcut placed many (measured: 47-69 % of the frames)
     fields = ("pes_batches", "pes_lost", "pes_dropped", "pes_reordered")
     assert [getattr(runs.counters, k) for k in fields] == [getattr(one.counters, k) for k in fields]
     assert len(grouped) < 0.25 * len(frames)  # the runs were long: the shortcut was exercised

@@ -3,8 +3,9 @@
 
 Little-endian signals, 11-bit ids; samples are 12-bit signed counts in ``[-2047, 2047]``, scaled by
 what the drive states in DRIVE_INFO. PES and injection batches (5 samples classic, 40 FD) are the
-hot path: their bit layout is read from the DBC once and packed with integer shifts; every other
-message goes through cantools. :func:`decode` raises only :class:`FrameError`, whatever the bytes.
+hot path: their bit layout is read from the DBC once, and runs of them are packed and unpacked in one
+compiled call (:mod:`.packing`, :func:`decode_many`); every other message goes through cantools.
+:func:`decode` raises only :class:`FrameError`, whatever the bytes.
 
 The message table and the timing of each message: ``docs/protocol.md``.
 """
@@ -385,6 +386,9 @@ def _checked(message: cantools.database.can.Message, signals: dict[str, Any]) ->
     """Encode-side range checks naming the field (ParameterError); plain ints and floats out."""
     out = {}
     ranges = _ranges(message.name)
+    if not message.is_multiplexed() and signals.keys() != ranges.keys():  # a multiplexed one: cantools checks
+        odd = sorted(signals.keys() ^ ranges.keys())
+        raise ParameterError(message.name, odd, f"exactly the signals {sorted(ranges)}")
     for name, value in signals.items():
         is_float, lo, hi = ranges[name]
         if is_float:
@@ -433,10 +437,9 @@ def encode(frame: Frame, fd: bool = False) -> tuple[int, bytes]:
     except KeyError as e:
         raise ParameterError(frame.message, e.args[0], "a signal of the message") from None
     try:
-        return message.frame_id, bytes(message.encode(signals, scaling=False, strict=False))  # checked above
-    except (cantools.database.EncodeError, KeyError) as e:  # e.g. signals not matching the DRIVE_INFO page
-        why = str(e) if isinstance(e, cantools.database.EncodeError) else f"the signals lack {e.args[0]!r}"
-        raise ParameterError(frame.message, signals, why) from e
+        return message.frame_id, bytes(message.encode(signals, scaling=False, strict=message.is_multiplexed()))
+    except cantools.database.EncodeError as e:  # e.g. signals not matching the DRIVE_INFO page
+        raise ParameterError(frame.message, signals, str(e)) from e
 
 
 def injection_frames(channel: Channel, seq: int, counts: np.ndarray, fd: bool = False) -> list[tuple[int, bytes]]:
@@ -505,7 +508,8 @@ def decode_many(frames: list[tuple[int, bytes]]) -> list[Frame | BatchRun | Fram
         arb, data = frames[i]
         batch = _BATCH_BY_ID.get(arb) if type(arb) is int else None
         j, length = i, batch[1].length if batch else -1
-        while j < n and frames[j][0] == arb and len(frames[j][1]) == length:
+        while (j < n and type(frames[j][0]) is int and frames[j][0] == arb and type(frames[j][1]) in _PAYLOADS
+               and len(frames[j][1]) == length):
             j += 1
         if j == i:
             try:
@@ -528,7 +532,10 @@ def decode_many(frames: list[tuple[int, bytes]]) -> list[Frame | BatchRun | Fram
     return out
 
 
-@dataclass(frozen=True)
+_PAYLOADS = (bytes, bytearray)  # what joins a run (anything else goes through decode)
+
+
+@dataclass(frozen=True, eq=False)
 class BatchRun:
     """Consecutive batch frames of one stream as they arrived (``stream``: ``PES``, ``INJ_DAC`` or
     ``INJ_REF``): their counters ``seqs`` and counts ``(n, B)``."""
