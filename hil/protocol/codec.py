@@ -321,31 +321,31 @@ class _BatchLayout:
     def batch(self) -> int:
         return len(self.starts)
 
-    def check(self, seq: int, counts: Any, batches: int = 1) -> np.ndarray:
-        """Validated counts of ``batches`` batches, shape ``(batches, B)`` (encode side: raises ParameterError)."""
-        arr = np.asarray(counts)
-        if arr.shape != (self.batch * batches,) or arr.dtype.kind not in "iu":
-            raise ParameterError("counts", f"{arr.dtype} array of shape {arr.shape}",
-                                 f"{self.batch * batches} integer counts for {batches} x {self.name}")
-        if arr.size and (arr.min() < self.lo or arr.max() > self.hi):
-            raise ParameterError("counts", [int(v) for v in arr if not self.lo <= v <= self.hi],
-                                 f"[{self.lo}, {self.hi}]")
-        if not isinstance(seq, int | np.integer) or not 0 <= seq < 1 << self.seq_bits:
-            raise ParameterError("seq", seq, f"integer in [0, {(1 << self.seq_bits) - 1}]")
-        return arr.astype(np.int64).reshape(batches, self.batch)
-
     @functools.cached_property
     def _starts(self) -> np.ndarray:
         return np.array(self.starts, dtype=np.int64)
 
-    def pack(self, seq: int, values: np.ndarray) -> bytes:
-        """Checked counts ``(n, B)`` (:meth:`check`) -> ``n`` payloads back to back, counters from ``seq`` on."""
-        return packing.pack(values, seq, SEQ_MODULO, self.length, self._starts, self.bits, self.seq_start,
-                            self.seq_bits).tobytes()
+    def pack(self, seq: int, counts: Any, batches: int = 1) -> bytes:
+        """``batches`` payloads back to back from ``B * batches`` counts, counters from ``seq`` on (modulo
+        ``SEQ_MODULO``); raises ParameterError naming the field (the encode side)."""
+        arr = np.asarray(counts)
+        if arr.shape != (self.batch * batches,) or arr.dtype.kind not in "iu":
+            raise ParameterError("counts", f"{arr.dtype} array of shape {arr.shape}",
+                                 f"{self.batch * batches} integer counts for {batches} x {self.name}")
+        if not isinstance(seq, int | np.integer) or not 0 <= seq < 1 << self.seq_bits:
+            raise ParameterError("seq", seq, f"integer in [0, {(1 << self.seq_bits) - 1}]")
+        wide = arr.dtype == np.uint64  # beyond int64 in the kernel: out of range all the same
+        payloads, ok = packing.pack((np.minimum(arr, self.hi + 1).astype(np.int64) if wide else arr).reshape(
+            batches, self.batch), int(seq), SEQ_MODULO, self.length, self._starts, self.bits, self.seq_start,
+            self.seq_bits, self.lo, self.hi)
+        if not ok:
+            raise ParameterError("counts", [int(v) for v in arr if not self.lo <= v <= self.hi],
+                                 f"[{self.lo}, {self.hi}]")
+        return payloads.tobytes()
 
-    def unpack(self, data: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``n`` payloads back to back -> counters ``(n,)``, counts ``(n, B)`` int16, and which rows are valid
-        (a count below the DBC minimum is reserved)."""
+    def unpack(self, data: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """``n`` payloads back to back -> counters ``(n,)``, counts ``(n, B)`` int16, which rows are valid
+        (a count below the DBC minimum is reserved), and how many are not."""
         return packing.unpack(np.frombuffer(data, dtype=np.uint8), self.length, self._starts, self.bits,
                               self.seq_start, self.seq_bits, self.lo)
 
@@ -426,7 +426,7 @@ def encode(frame: Frame, fd: bool = False) -> tuple[int, bytes]:
         if stream is None:
             raise ParameterError("InjectionBatch.channel", frame.channel, "Channel.DAC or Channel.REF")
         lay = _LAYOUT[bool(fd), stream]
-        return lay.frame_id, lay.pack(frame.seq, lay.check(frame.seq, frame.counts))  # one batch
+        return lay.frame_id, lay.pack(frame.seq, frame.counts)
     if not isinstance(frame, _Frame):
         raise TypeError(f"not a protocol frame: {frame!r}")
     message = database().get_message_by_name(frame.message)
@@ -460,7 +460,7 @@ def pes_frames(seq: int, counts: np.ndarray, fd: bool = False) -> list[tuple[int
 
 
 def _batch_frames(lay: _BatchLayout, seq: int, counts: np.ndarray) -> list[tuple[int, bytes]]:
-    payloads, n = lay.pack(seq, lay.check(seq, counts, len(counts) // lay.batch)), lay.length
+    payloads, n = lay.pack(seq, counts, len(counts) // lay.batch), lay.length
     return [(lay.frame_id, payloads[i:i + n]) for i in range(0, len(payloads), n)]
 
 
@@ -486,7 +486,7 @@ def decode(arbitration_id: int, data: bytes) -> Frame:
         raise FrameError("length", f"{message.name} (0x{fid:03X}) needs {message.length} bytes, "
                                    f"got {len(data)}")
     if batch:
-        seqs, counts, valid = batch[1].unpack(data)
+        seqs, counts, valid, _ = batch[1].unpack(data)
         if not valid[0]:
             raise batch[1].reserved(counts[0])
         return BatchRun(batch[0], seqs, counts).batches()[0]
@@ -518,9 +518,9 @@ def decode_many(frames: list[tuple[int, bytes]]) -> list[Frame | BatchRun | Fram
                 out.append(exc)
             i += 1
             continue
-        seqs, counts, valid = batch[1].unpack(b"".join([d for _, d in frames[i:j]]))
+        seqs, counts, valid, invalid = batch[1].unpack(b"".join([d for _, d in frames[i:j]]))
         i, start = j, 0
-        if valid.all():
+        if not invalid:
             out.append(BatchRun(batch[0], seqs, counts))
             continue
         for bad in [*np.flatnonzero(~valid), valid.size]:
@@ -570,15 +570,12 @@ def quantise(values: np.ndarray, lsb: float) -> tuple[np.ndarray, int]:
     """
     if not (isinstance(lsb, int | float | np.floating) and math.isfinite(lsb) and lsb > 0):
         raise ParameterError("lsb", lsb, "finite > 0")
-    v = np.asarray(values, dtype=float)
-    if not np.all(np.isfinite(v)):
-        raise ValueError(f"quantise: {np.count_nonzero(~np.isfinite(v))} non-finite values")
-    counts = np.rint(np.clip(v, -_BEYOND * lsb, _BEYOND * lsb) / lsb)  # clipped first: the quotient is finite
-    clipped = int(np.count_nonzero(np.abs(counts) > COUNT_MAX))
-    return np.clip(counts, -COUNT_MAX, COUNT_MAX).astype(np.int16), clipped
-
-
-_BEYOND = COUNT_MAX + 1  # a value clipped here still rounds beyond COUNT_MAX
+    v = np.ascontiguousarray(values, dtype=float)
+    counts = np.empty(v.shape, dtype=np.int16)
+    clipped, non_finite = packing.counts(v.reshape(-1), float(lsb), COUNT_MAX, counts.reshape(-1))
+    if non_finite:
+        raise ValueError(f"quantise: {non_finite} non-finite values")
+    return counts, clipped
 
 
 # ---------------------------------------------------------------------------------------- DRIVE_INFO
