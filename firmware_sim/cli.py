@@ -67,8 +67,9 @@ class UsageError(ValueError):
         super().__init__(f"{field} {str(value)!r}: {why + '; ' if why else ''}allowed: {allowed}")
 
 
-def open_port(link: str) -> Port:
-    """``socketcand://HOST:PORT`` (this process serves it) or ``socketcan://CHANNEL``."""
+def open_port(link: str, lockstep: bool = False) -> Port:
+    """``socketcand://HOST:PORT`` (this process serves it; to clients that coalesce their writes in
+    ``lockstep``) or ``socketcan://CHANNEL``."""
     from .ports import BusPort, SocketcandServer
 
     url = urlparse(link)
@@ -78,7 +79,7 @@ def open_port(link: str) -> Port:
         except ValueError as exc:  # out of range, not a number
             raise UsageError("--link", link, LINK_ALLOWED, str(exc)) from None
         try:
-            return SocketcandServer(url.hostname or "127.0.0.1", port)
+            return SocketcandServer(url.hostname or "127.0.0.1", port, coalescing=lockstep)
         except OSError as exc:
             raise UsageError("--link", link, "a free local address to listen on (PORT 0 picks one)",
                              exc.strerror or str(exc)) from None
@@ -180,7 +181,7 @@ def _run(args: argparse.Namespace) -> int:
     from .node import DriveNode
     from .ports import SocketcandServer
 
-    port = open_port(args.link)
+    port = open_port(args.link, lockstep=args.mode == "lockstep")
     node = DriveNode(drive, port, mode=args.mode, policy=args.policy, watchdog_s=args.watchdog)
     drive.run(0)  # compile the servo loop before announcing readiness
     from hil.runtime.priority import raise_priority

@@ -94,8 +94,10 @@ class SocketcandServer(Port):
     #: listening; blocking on it would also stall every other client): it is dropped
     BACKLOG_BYTES = 8 << 20
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 0, channel: str = "can0"):
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, channel: str = "can0", coalescing: bool = False):
         self.channel = channel
+        #: clients write without TCP_NODELAY (lockstep, ``?tcp_tune=0``): acked at once before each wait
+        self.coalescing = coalescing
         self.listener = socket.create_server((host, port))
         self.listener.setblocking(False)
         self.address = self.listener.getsockname()[:2]
@@ -155,7 +157,7 @@ class SocketcandServer(Port):
     def recv(self, timeout: float) -> list[tuple[int, bytes, float]]:
         # About to wait for a client: ack what it sends at once, so that its Nagle (a lockstep client's
         # tcp_tune=0) never holds a write for a delayed ack. While busy, acks ride on the frames sent back.
-        if timeout > 0 and _QUICKACK is not None:
+        if timeout > 0 and self.coalescing and _QUICKACK is not None:
             for c in self.clients:
                 c.sock.setsockopt(socket.IPPROTO_TCP, _QUICKACK, 1)
         socks = [self.listener] + [c.sock for c in self.clients]
