@@ -334,10 +334,10 @@ class _BatchLayout:
                                  f"{self.batch * batches} integer counts for {batches} x {self.name}")
         if not isinstance(seq, int | np.integer) or not 0 <= seq < 1 << self.seq_bits:
             raise ParameterError("seq", seq, f"integer in [0, {(1 << self.seq_bits) - 1}]")
-        wide = arr.dtype == np.uint64  # beyond int64 in the kernel: out of range all the same
-        payloads, ok = packing.pack((np.minimum(arr, self.hi + 1).astype(np.int64) if wide else arr).reshape(
-            batches, self.batch), int(seq), SEQ_MODULO, self.length, self._starts, self.bits, self.seq_start,
-            self.seq_bits, self.lo, self.hi)
+        arr = np.minimum(arr, self.hi + 1) if arr.dtype == np.uint64 else arr  # beyond int64: out of range
+        payloads, ok = packing.pack(arr.astype(np.int64).reshape(batches, self.batch), int(seq), SEQ_MODULO,
+                                    self.length, self._starts, self.bits, self.seq_start, self.seq_bits, self.lo,
+                                    self.hi)  # one signature: compiled (or loaded) at import, below
         if not ok:
             raise ParameterError("counts", [int(v) for v in arr if not self.lo <= v <= self.hi],
                                  f"[{self.lo}, {self.hi}]")
@@ -364,6 +364,8 @@ def _layouts() -> dict[tuple[bool, str], _BatchLayout]:
 
 
 _LAYOUT = _layouts()
+for _lay in _LAYOUT.values():  # the kernels compiled (or loaded from numba's cache) now, not on a first frame
+    _lay.unpack(_lay.pack(0, np.zeros(_lay.batch, dtype=np.int16)))
 _STREAM = {Channel.DAC: "INJ_DAC", Channel.REF: "INJ_REF"}
 _BATCH_BY_ID = {lay.frame_id: (stream, lay) for (_, stream), lay in _LAYOUT.items()}
 _FRAME_CLASSES = {cls.message: cls for cls in (Engage, EngageAck, DriveSync, DriveStatus, Heartbeat,
@@ -634,3 +636,6 @@ class InfoAssembler:
         del v["batch"]
         v["rpm"] = float(v["rpm"])
         return DriveInfo(**v)
+
+
+quantise(np.zeros(1), 1.0)  # its kernel compiled (or loaded) at import, as the packing kernels above
