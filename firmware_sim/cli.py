@@ -136,6 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=None, help="stop by itself after this long")
     ap.add_argument("--watchdog", type=float, default=1.0, help="seconds without frames before ramp-out")
     ap.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority for the real-time loop (0: off)")
+    ap.add_argument("--busy-poll", action="store_true", help="real time: read the link without waiting (spins a core)")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore")
     try:
@@ -182,7 +183,8 @@ def _run(args: argparse.Namespace) -> int:
     from .ports import SocketcandServer
 
     port = open_port(args.link, lockstep=args.mode == "lockstep")
-    node = DriveNode(drive, port, mode=args.mode, policy=args.policy, watchdog_s=args.watchdog)
+    node = DriveNode(drive, port, mode=args.mode, policy=args.policy, watchdog_s=args.watchdog,
+                     busy_poll=args.busy_poll)
     drive.run(0)  # compile the servo loop before announcing readiness
     from hil.runtime.priority import raise_priority
 

@@ -46,12 +46,14 @@ class DriveNode:
     """Runs an :class:`EmulatedDrive` on a :class:`Port`."""
 
     def __init__(self, drive: EmulatedDrive, port: Port, mode: str = "lockstep", policy: str = "hold",
-                 fd: bool | None = None, watchdog_s: float = 1.0, heartbeat_revolutions: int = 8):
+                 fd: bool | None = None, watchdog_s: float = 1.0, heartbeat_revolutions: int = 8,
+                 busy_poll: bool = False):
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode={mode!r}: allowed 'lockstep', 'realtime'")
         if policy not in ("hold", "zero"):
             raise ValueError(f"policy={policy!r}: allowed 'hold', 'zero'")
         self.drive, self.port, self.mode, self.policy = drive, port, mode, policy
+        self.busy_poll = busy_poll  # real time: read the port without waiting until the next deadline
         info = drive.info
         self.fd = choose_layout(info.fs_hz, info.sectors) if fd is None else fd
         self.batch, self.pes_id, self.inj_ids = codec.layout(self.fd)
@@ -293,7 +295,7 @@ class DriveNode:
         due_compute = self.t0 + (k - self.s0 + b) / fs
         now = time.perf_counter()
         if now < due_compute:
-            self._handle(self.port.recv(min(due_compute - now, 0.01)))
+            self._handle(self.port.recv(0.0 if self.busy_poll else min(due_compute - now, 0.01)))
             self._flush()
             return
         self._handle(self.port.recv(0.0))  # behind (a stall on our side): take what has arrived first

@@ -1,6 +1,7 @@
 """The emulated drive: determinism, ground truth, RRO lines, clamping (independent computations cited)."""
 
 import dataclasses
+import time
 
 import numpy as np
 import pytest
@@ -294,8 +295,6 @@ def test_bus_port_gives_what_one_read_drained_one_arrival_time():
     """The drive's python-can port (SocketCAN where the kernel has it; python-can's in-process virtual bus
     here): data frames in order, each with the time the read ended (so a run of them is placed at once, and
     none looks earlier than it arrived); error and remote frames are counted as malformed."""
-    import time
-
     import can
 
     from firmware_sim.ports import BusPort
@@ -314,3 +313,24 @@ def test_bus_port_gives_what_one_read_drained_one_arrival_time():
     assert [(i, d) for i, d, _ in got] == [(0x110, bytes([k] * 8)) for k in range(5)]
     assert len({t for _, _, t in got}) == 1 and got[0][2] >= before
     assert port.malformed == 2
+
+
+@pytest.mark.parametrize("busy_poll", [False, True])
+def test_a_busy_polling_drive_reads_without_waiting(graham, busy_poll):
+    """Real time, before its next deadline: the drive waits on its port for frames (up to 10 ms), or with
+    ``busy_poll`` reads it at once and comes back (the caller's loop spins)."""
+    from firmware_sim.node import DriveNode
+
+    class Port(_NullPort):
+        timeouts = []
+
+        def recv(self, timeout):
+            self.timeouts.append(timeout)
+            return []
+
+    port = Port()
+    node = DriveNode(EmulatedDrive(graham, seed=1), port, mode="realtime", busy_poll=busy_poll)
+    node.t0, node.s0 = time.perf_counter() + 10.0, node.drive.sample  # the next deadline 10 s away
+    node._realtime()
+    assert port.timeouts == ([0.0] if busy_poll else [0.01])
+    assert node.drive.sample == 0  # nothing computed before its time

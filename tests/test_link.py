@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from firmware_sim.drive import EmulatedDrive
 from hil.algorithms.base import Compensator, Injection, ZeroInjection
-from hil.bench.harness import drive_process, readline
+from hil.bench.harness import drive_process, readline, realtime_extra
 from hil.core import Channel
 from hil.protocol import codec
 from hil.protocol.link import Link, bus_config
@@ -295,3 +295,20 @@ def test_the_last_revolution_asked_for_is_kept_by_sector_for_a_replay():
         j += size
         assert loop._asked.tolist() == want.tolist(), size
     assert len(sent_frames) == (j - 7) // 5  # classic layout: 5 samples a frame
+
+
+@pytest.mark.slow
+def test_busy_polling_reads_without_waiting_on_both_sides_in_real_time():
+    """``busy_poll`` (hil run --busy-poll, firmware-sim --busy-poll): the loop reads the bus with a zero
+    timeout, and the real-time drive serves 40 revolutions to it with nothing lost."""
+    with drive_process("graham2006", "realtime", seed=3, extra=realtime_extra(busy_poll=True), seconds=60) as (_, url):
+        with Link.open(url) as link:
+            loop = CompensatorLoop(link, lookahead=120, busy_poll=True)
+            loop.engage(ZeroInjection(loop.info, loop.lookahead, Channel.DAC), ramp_in=False)
+            timeouts, poll = [], link.poll
+            link.poll = lambda timeout: timeouts.append(timeout) or poll(timeout)
+            served = []
+            loop.run(lambda k, pes: served.append(pes.size) or sum(served) >= 40 * loop.info.sectors, seconds=20)
+            loop.disengage()
+    assert sum(served) >= 40 * loop.info.sectors and set(timeouts) == {0.0}
+    assert loop.counters.pes_lost == 0

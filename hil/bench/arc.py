@@ -34,7 +34,7 @@ from hil.core import ParameterError
 from hil.runtime.loop import LinkFault
 
 from . import add_model_args, print_result, progress
-from .harness import drive_process, lockstep_run
+from .harness import drive_process, lockstep_run, realtime_extra
 from .product import bench_model, oracle_comparison
 from .truth import truth_model
 
@@ -98,7 +98,8 @@ def _theory(p: Preset, model: DriveModel, designs: dict, lookahead: int) -> dict
     return out
 
 
-def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_priority: int) -> dict:
+def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_priority: int,
+              busy_poll: bool = False) -> dict:
     """``seconds`` of real time against the drive at ``lookahead``: its own late count over the samples engaged,
     the PES 3 sigma of the last revolutions, and the loop's time split and turnaround."""
     from hil.algorithms.stats import RevolutionAccumulator
@@ -106,16 +107,16 @@ def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_p
     from hil.runtime.loop import CompensatorLoop
     from hil.runtime.priority import raise_priority, restore_priority
 
-    extra = ("--rt-priority", str(rt_priority)) if rt_priority else ()
-    with drive_process(preset, "realtime", seed=seed, seconds=seconds + 60, extra=extra) as (_, url):
+    with drive_process(preset, "realtime", seed=seed, seconds=seconds + 60,
+                       extra=realtime_extra(rt_priority, busy_poll)) as (_, url):
         sched = raise_priority(rt_priority)
         link = Link.open(url)
         try:
-            loop = CompensatorLoop(link, lookahead=lookahead)
+            loop = CompensatorLoop(link, lookahead=lookahead, busy_poll=busy_poll)
             comp = make(loop.info, loop.lookahead)
             # the design took seconds of real time: the PES queued meanwhile is stale, and engaging behind it
             # tripped the drive's watchdog before the first block; a new loop reads DRIVE_INFO past it
-            loop = CompensatorLoop(link, lookahead=lookahead)
+            loop = CompensatorLoop(link, lookahead=lookahead, busy_poll=busy_poll)
             acc = RevolutionAccumulator(loop.info.sectors, window=1)
             rows = []
             t_end = time.perf_counter() + seconds
@@ -130,7 +131,8 @@ def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_p
             restore_priority()
     late, served = counters.get("drive_late", 0), counters["computed_samples"]  # both with the tail
     split = {k: v for k, v in counters.items() if k.endswith("_us_per_sample") or k.startswith("turnaround_us")}
-    return {"lookahead_samples": loop.lookahead, "seconds": seconds, "scheduling": sched, "samples": served,
+    return {"lookahead_samples": loop.lookahead, "seconds": seconds, "scheduling": sched, "busy_poll": busy_poll,
+            "samples": served,
             "on_time_fraction": round(1 - late / max(served, 1), 6), "late_samples": late,
             "lost": counters["pes_lost"] + counters.get("drive_lost", 0),
             **({k: round(v, 4) for k, v in pes_stats(np.array(rows)[-min(200, len(rows) // 2):]).items()
@@ -169,7 +171,7 @@ def bench_arc(preset: str = "perez2008", seconds: float = 10.0, lookahead: int =
               rows: tuple[str, ...] = (), locations: int = 0, tail_revolutions: int = 600,
               plot: str | None = None, realtime_seconds: float = 10.0,
               realtime_lookaheads: tuple[int, ...] = REALTIME_LOOKAHEADS,
-              rt_priority: int = 0, model: str = "commission", oracle: bool = True,
+              rt_priority: int = 0, model: str = "commission", oracle: bool = True, busy_poll: bool = False,
               params: dict | None = None) -> dict:
     """The product's design from the commissioned model (and the oracle's), then optionally the paper's
     Table I (``rows``) / Table II (``locations``) on the same model; ``seconds`` of drive time per run.
@@ -302,7 +304,8 @@ def bench_arc(preset: str = "perez2008", seconds: float = 10.0, lookahead: int =
         for la in realtime_lookaheads:
             _progress(f"real time: {realtime_seconds:.0f} s, look-ahead {la}")
             try:
-                rt = _realtime(preset, product(drive_model, **REALTIME), realtime_seconds, la, seed, rt_priority)
+                rt = _realtime(preset, product(drive_model, **REALTIME), realtime_seconds, la, seed, rt_priority,
+                               busy_poll)
             except (LinkFault, RuntimeError) as exc:  # e.g. the drive's watchdog: the answers came too late
                 rt = {"lookahead_samples": la, "error": str(exc)}
             else:
@@ -333,6 +336,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
                    help="the real-time runs' look-aheads [samples], comma-separated (default "
                         f"{','.join(map(str, REALTIME_LOOKAHEADS))})")
     p.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority of the real-time leg (0: off)")
+    p.add_argument("--busy-poll", action="store_true", help="the real-time leg's processes read without waiting")
     p.add_argument("--locations", type=int, default=0, help="RRO profiles/seeds of the Table II comparison")
     add_model_args(p)
 
@@ -342,4 +346,4 @@ def main(args: argparse.Namespace) -> int:
     return print_result(bench_arc(args.preset, args.seconds, args.lookahead, args.seed, rows, args.locations,
                                   plot=args.plot, realtime_seconds=args.realtime_seconds,
                                   realtime_lookaheads=args.realtime_lookaheads, rt_priority=args.rt_priority,
-                                  model=args.model, oracle=not args.no_oracle), args.json)
+                                  model=args.model, oracle=not args.no_oracle, busy_poll=args.busy_poll), args.json)

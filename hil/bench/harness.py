@@ -43,6 +43,11 @@ def readline(proc: subprocess.Popen, timeout: float = READY_TIMEOUT_S) -> str:
     return proc.stdout.readline()
 
 
+def realtime_extra(rt_priority: int = 0, busy_poll: bool = False) -> tuple[str, ...]:
+    """firmware-sim's arguments of a real-time leg: SCHED_FIFO at ``rt_priority`` (0: off), busy polling."""
+    return (("--rt-priority", str(rt_priority)) if rt_priority else ()) + (("--busy-poll",) if busy_poll else ())
+
+
 @contextmanager
 def drive_process(preset: str = "graham2006", mode: str = "lockstep", seed: int = 0, port: int = 0,
                   extra: tuple[str, ...] = (), seconds: float = 3600.0,

@@ -20,7 +20,7 @@ from hil.runtime.loop import CompensatorLoop, LinkFault
 from hil.runtime.priority import raise_priority, restore_priority
 
 from . import print_result, progress
-from .harness import cpu_seconds, drive_process
+from .harness import cpu_seconds, drive_process, realtime_extra
 
 #: look-ahead of the lockstep run: deeper pipelining between the two processes, same numbers
 LOCKSTEP_REVOLUTIONS = 5
@@ -29,9 +29,10 @@ LOCKSTEP_REVOLUTIONS = 5
 _progress = progress("link")
 
 
-def _engaged_run(url: str, lookahead: int, revolutions: int | None, seconds: float | None, drive_pid: int) -> dict:
+def _engaged_run(url: str, lookahead: int, revolutions: int | None, seconds: float | None, drive_pid: int,
+                 busy_poll: bool = False) -> dict:
     with Link.open(url) as link:
-        loop = CompensatorLoop(link, lookahead=lookahead)
+        loop = CompensatorLoop(link, lookahead=lookahead, busy_poll=busy_poll)
         n = loop.info.sectors
         done = [0]
         t0 = time.perf_counter()
@@ -62,10 +63,11 @@ def _engaged_run(url: str, lookahead: int, revolutions: int | None, seconds: flo
 
 
 def bench_link(preset: str = "graham2006", seconds: float = 60.0, revolutions: int = 2000,
-               rt_priority: int = 0, realtime_lookahead: int | None = None) -> dict:
+               rt_priority: int = 0, realtime_lookahead: int | None = None, busy_poll: bool = False) -> dict:
     """Lockstep speed and real-time on-time fraction for ``preset`` (see module doc).
 
-    ``rt_priority`` > 0 runs both real-time processes under SCHED_FIFO at that priority;
+    ``rt_priority`` > 0 runs both real-time processes under SCHED_FIFO at that priority, ``busy_poll``
+    has both read the link without waiting (each spins on a core);
     ``realtime_lookahead`` is the real-time run's look-ahead in samples (default one revolution).
     """
     n = load_preset(preset).sectors
@@ -74,10 +76,10 @@ def bench_link(preset: str = "graham2006", seconds: float = 60.0, revolutions: i
     with drive_process(preset, "lockstep", seconds=seconds + 600) as (proc, url):
         lock = _engaged_run(url, LOCKSTEP_REVOLUTIONS * n, revolutions, None, proc.pid)
     _progress(f"real time: {seconds:.0f} s with a look-ahead of {realtime_lookahead} samples")
-    extra = ("--rt-priority", str(rt_priority)) if rt_priority else ()
+    extra = realtime_extra(rt_priority, busy_poll)
     with drive_process(preset, "realtime", seconds=seconds + 60, extra=extra) as (proc, url):
         sched = raise_priority(rt_priority)
-        rt = _engaged_run(url, realtime_lookahead, None, seconds, proc.pid)
+        rt = _engaged_run(url, realtime_lookahead, None, seconds, proc.pid, busy_poll)
         restore_priority()
     late = rt.get("drive_late", 0)  # counted over every sample served, the tail's too
     fs = lock["fs_hz"]
@@ -101,6 +103,7 @@ def bench_link(preset: str = "graham2006", seconds: float = 60.0, revolutions: i
         "realtime_split": {k: rt[k] for k in split},
         "lookahead_samples": rt["lookahead"],
         "realtime_scheduling": sched,
+        "realtime_busy_poll": busy_poll,
         "busload_pct": round(busload(fs, n, fd=fd)["busload_pct"], 2),
         "can_fd": fd,
     }
@@ -128,8 +131,9 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority of the real-time run (0: off)")
     p.add_argument("--realtime-lookahead", type=int, default=None,
                    help="the real-time run's look-ahead [samples] (default one revolution)")
+    p.add_argument("--busy-poll", action="store_true", help="the real-time run's processes read without waiting")
 
 
 def main(args: argparse.Namespace) -> int:
     return print_result(bench_link(args.preset, args.seconds, args.revolutions, args.rt_priority,
-                                   args.realtime_lookahead), args.json)
+                                   args.realtime_lookahead, args.busy_poll), args.json)

@@ -35,6 +35,8 @@ def add_run_args(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     ap.add_argument("--baseline-revolutions", type=int, default=16,
                     help="with --method: revolutions measured idle before it starts")
     ap.add_argument("--lookahead", type=int, default=None, help="samples ahead (default one revolution)")
+    ap.add_argument("--busy-poll", action="store_true",
+                    help="read the bus without waiting (a core spinning): real time at a small look-ahead")
     ap.add_argument("--state-dir", default=None, help="learned state and the commissioned model are kept here")
     ap.add_argument("--model", default=None, help="a drive model file (hil commission --out) to design from")
     ap.add_argument("--record-dir", default=None, help="every run is recorded in a new directory here")
@@ -63,7 +65,7 @@ def open_service(args: argparse.Namespace, session: zenoh.Session | None, progre
     model = DriveModelFile.load(args.model) if getattr(args, "model", None) else None
     with running_service(args.link, station=args.station, drive=args.drive, publisher=publisher,
                          commands=commands, store=store, lookahead=args.lookahead, progress=progress,
-                         model=model) as svc:
+                         model=model, busy_poll=args.busy_poll) as svc:
         if args.record_dir:
             run_dir = Path(args.record_dir) / f"{args.station}-{args.drive}-{time.strftime('%Y%m%d-%H%M%S')}"
             svc.recorder = Recorder(run_dir, {"args": {k: v for k, v in vars(args).items() if _plain(v)}},

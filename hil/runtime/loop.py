@@ -82,8 +82,11 @@ class CompensatorLoop:
     """Runs one compensator against one drive over a :class:`Link`."""
 
     def __init__(self, link: Link, lookahead: int | None = None, limits: SafetyLimits | None = None,
-                 timeout_s: float = 2.0, info_timeout: float = 3.0):
+                 timeout_s: float = 2.0, info_timeout: float = 3.0, busy_poll: bool = False):
         tune_interpreter()
+        #: how long a read of the bus waits for a frame: 0 with ``busy_poll`` (this thread spins on a core,
+        #: for real time at a small look-ahead: no wake-up per frame)
+        self.poll_s = 0.0 if busy_poll else 0.02
         self.link = link
         self.info, self.batch = request_info(link, info_timeout)
         self.fd = choose_layout(self.info.fs_hz, self.info.sectors)
@@ -321,7 +324,7 @@ class CompensatorLoop:
         c = self.counters
         while t_end is None or time.perf_counter() < t_end:
             cpu = time.thread_time()
-            frames = self.link.poll(0.02)
+            frames = self.link.poll(self.poll_s)
             c.receive_cpu_s += time.thread_time() - cpu
             now = time.perf_counter()
             placed = [got for f in frames for got in self._frame(f)] + ([] if frames else self._release())

@@ -75,13 +75,14 @@ class Service:
                  store: StateStore | None = None, recorder=None, lookahead: int | None = None,
                  stats_window: int = 16, progress: bool = False, limits: SafetyLimits | None = None,
                  policy: FaultPolicy | None = None, reopen: Callable[[], Link] | None = None,
-                 model: DriveModelFile | None = None):
+                 model: DriveModelFile | None = None, busy_poll: bool = False):
         self.policy = policy or FaultPolicy()
         self.handler = CommandHandler(self)
         self.reopen = reopen
         for method in registry.methods():  # import them now: a first start must not stall the engaged link
             registry.compensator_class(method)
-        self.loop_args = {"lookahead": lookahead, "limits": limits, "timeout_s": self.policy.timeout_s}
+        self.loop_args = {"lookahead": lookahead, "limits": limits, "timeout_s": self.policy.timeout_s,
+                          "busy_poll": busy_poll}
         self._workers: dict[str, ThreadPoolExecutor] = {}  # off the loop: "design" (methods), "fit" (_off_loop)
         self._designing: list[tuple[Any, Future]] = []  # start commands answered once their design is done
         self._serving = False  # inside run()
