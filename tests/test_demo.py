@@ -77,3 +77,25 @@ def test_default_demo_table_every_iteration_over_one_window():
         if r["rro_3sigma_pct"] is not None and m >= 2:
             ratio = r["pes_3sigma_pct"] ** 2 / (r["rro_3sigma_pct"] ** 2 + r["nrro_3sigma_pct"] ** 2)
             assert 1 - 1 / m - 0.01 <= ratio <= 1.01, (ratio, r)
+
+
+def test_iteration_rows_hold_every_revolution_their_table_was_in_effect():
+    """A real-time fault ramps the method out and in under another state label while its table stays in
+    effect: those revolutions belong to the table's row, whose window (the service's stats since the table
+    took effect) counts them too (the CI run that found it: a row of 2 revolutions stating a window of 9)."""
+    from hil.bench.summary import iteration_table
+
+    def rev(r, state, table, window):
+        return {"revolution": r, "state": state, "table_revolution": table, "window_revolutions": window,
+                "pes_3sigma_pct": 5.0, "window_pes_3sigma_pct": 5.0, "rro_3sigma_pct": 1.0,
+                "nrro_3sigma_pct": 4.9, "max_abs_pes_pct": 9.0}
+
+    history = [rev(0, "idle", None, 1), rev(1, "idle", None, 2), rev(2, "identifying", None, 1),
+               rev(3, "identifying", 3, 1)]  # the identification's table in effect: the label lags
+    history += [rev(r, "learning", 3, r - 2) for r in range(4, 8)]
+    history += [rev(r, "fault", 3, r - 2) for r in range(8, 13)]  # ramped out and in, the same table
+    history += [rev(r, "learning", 3, r - 2) for r in range(13, 15)]
+    history += [rev(r, "learning", 15, r - 14) for r in range(15, 18)]
+    rows = iteration_table(history, "graham2006", 1)["history"]
+    assert [(r["row"], r["iteration"], r["revolutions"], r["window_revolutions"]) for r in rows] == [
+        ("baseline", None, 2, 2), ("identification", None, 1, 1), ("iteration", 0, 12, 12), ("iteration", 1, 3, 3)]

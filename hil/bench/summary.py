@@ -37,8 +37,10 @@ def iteration_table(history: list[dict], preset: str, seed: int) -> dict:
     rows: list[tuple[str, list[dict]]] = []  # (kind, its revolutions), in order
     for h in history:
         kind = {"idle": "baseline", "identifying": "identification", "learning": "iteration"}.get(h["state"])
-        if kind == "identification" and h.get("table_revolution") is not None:
-            kind = "iteration"  # a table was in effect: the state's label lags when one block held several revolutions
+        if h.get("table_revolution") is not None:
+            # a table was in effect, whatever the label: it lags when one block held several revolutions, and a
+            # real-time fault's ramp out and in keeps the table (its window counts those revolutions too)
+            kind = "iteration"
         if kind is None:
             continue
         same = rows and rows[-1][0] == kind and (kind != "iteration" or rows[-1][1][-1].get("table_revolution")
