@@ -74,7 +74,7 @@ def drive_restart_row(preset: str = PRESET) -> dict:
         svc = stack.enter_context(running_service(url))
         comp = _learn(svc, 3)
         it0 = comp.iteration
-        rro0 = svc.history[-1]["rro_3sigma_pct"]
+        rro0 = _last_rro(svc)
         proc.kill()  # by its id: this process started it
         proc.wait()
         t0 = time.perf_counter()
@@ -83,12 +83,18 @@ def drive_restart_row(preset: str = PRESET) -> dict:
             ok = _run_until(svc, _resumed(comp), 30)
             detected, recovered = _fault_times(svc, t0)
             _run_revs(svc, 20, 10)
-            rro1 = svc.history[-1]["rro_3sigma_pct"]
+            rro1 = _last_rro(svc)
             row = _row("drive_restarted", injected=1, detected=len(svc.faults), detection_s=detected,
                        recovery_s=recovered, recovered=ok and comp.iteration >= it0,
                        data_lost=max(0, it0 - comp.iteration), rro_before_pct=round(rro0, 3),
                        rro_after_pct=round(rro1, 3), alarm=svc.faults[0]["alarm"] if svc.faults else None)
     return row
+
+
+def _last_rro(svc) -> float:
+    """The latest RRO 3 sigma the service's statistics could tell: over a window of two revolutions or more (a
+    table that took effect on the last revolution leaves one, whose RRO is not defined)."""
+    return next(h["rro_3sigma_pct"] for h in reversed(svc.history) if h["window_revolutions"] >= 2)
 
 
 def _hil_run(url: str, state_dir: Path, record_dir: Path, seconds: float, log: Path,
