@@ -191,7 +191,7 @@ def _run(args: argparse.Namespace) -> int:
     sched = raise_priority(args.rt_priority)
     where = args.link
     if isinstance(port, SocketcandServer):  # lockstep: throughput counts, not latency (hil.protocol.link)
-        where = f"socketcand://{port.address[0]}:{port.address[1]}" + ("?tcp_tune=0" if args.mode == "lockstep" else "")
+        where = f"socketcand://{port.address[0]}:{port.address[1]}" + ("?tcp_tune=0" if port.coalescing else "")
     print(json.dumps({"ready": where, "preset": preset.name, "mode": args.mode, "scheduling": sched}), flush=True)
     try:
         node.serve(seconds=args.seconds)

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field, fields
 from hil.core import ParameterError
 from hil.protocol import codec
 
-from .ports import SEND, read_chunk, split_messages
+from .ports import SEND, read_chunk, send_frame, split_messages
 
 UP, DOWN = "up", "down"
 KINDS = ("loss", "duplicate", "reorder", "corrupt_seq", "corrupt_length", "corrupt_id", "stall")
@@ -346,10 +346,8 @@ class FaultProxy:
 def _parse(direction: str, msg: bytes) -> Frame | None:
     if direction == UP:
         m = SEND.fullmatch(msg)
-        if m is None:
-            return None
-        data = bytes(int(x, 16) for x in m.group(3).split())
-        return (int(m.group(1), 16), data, b"") if len(data) == int(m.group(2), 16) else None
+        frame = None if m is None else send_frame(m)
+        return None if frame is None else (*frame, b"")
     m = _FRAME.fullmatch(msg)
     if m is None or len(m.group(3)) % 2:
         return None

@@ -27,6 +27,13 @@ SEND = re.compile(rb"<\s*send\s+([0-9A-Fa-f]{1,8})\s+([0-9A-Fa-f]{1,2})((?:\s+[0
 _MESSAGE = re.compile(SEND.pattern + rb"|<[^>]*>")
 
 
+def send_frame(m: re.Match) -> Frame | None:
+    """The ``(id, data)`` of a :data:`SEND` match, or None where its data are not the length it states."""
+    arb, dlc, data = m.groups()
+    data = data.lower().split()
+    return (int(arb, 16), bytes(map(_BYTE.__getitem__, data))) if len(data) == int(dlc, 16) else None
+
+
 class Port(ABC):
     """Frame transport of the drive's node."""
 
@@ -199,13 +206,12 @@ class SocketcandServer(Port):
         found, c.buf, overflow = _messages(c.buf, 4096)
         self.malformed += overflow
         for m in found:
-            arb, dlc, data = m.groups()
-            if arb is not None:
-                data = data.lower().split()
-                if len(data) != int(dlc, 16):
+            if m.group(1) is not None:  # a send
+                frame = send_frame(m)
+                if frame is None:
                     self.malformed += 1
-                    continue
-                frames.append((int(arb, 16), bytes(map(_BYTE.__getitem__, data))))
+                else:
+                    frames.append(frame)
             elif c.stage == "open" and m.group().startswith(b"< open"):
                 self._write(c, b"< ok >")
                 c.stage = "rawmode"

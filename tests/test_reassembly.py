@@ -258,7 +258,8 @@ def test_runs_of_batches_are_placed_as_one_by_one(kind):
     one, runs = _loop_without_link(), _loop_without_link()
     taken = []  # the runs the shortcut placed
     feed = runs.pes_order.feed_in_order
-    runs.pes_order.feed_in_order = lambda seqs, last: feed(seqs, last) and not taken.append(len(seqs))
+    runs.pes_order.feed_in_order = lambda follows, last: feed(follows, last) and not taken.append(
+        follows.__self__.seqs.size)  # the run's batches
     assert _handed(runs, grouped) == _handed(one, frames)
     assert sum(taken) > 0.3 * len(frames)  # the shortcut placed many (measured: 47-69 % of the frames)
     fields = ("pes_batches", "pes_lost", "pes_dropped", "pes_reordered")

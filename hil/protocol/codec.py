@@ -367,6 +367,7 @@ _LAYOUT = _layouts()
 for _lay in _LAYOUT.values():  # the kernels compiled (or loaded from numba's cache) now, not on a first frame
     _lay.unpack(_lay.pack(0, np.zeros(_lay.batch, dtype=np.int16)))
 _STREAM = {Channel.DAC: "INJ_DAC", Channel.REF: "INJ_REF"}
+_CHANNEL = {stream: channel for channel, stream in _STREAM.items()}
 _BATCH_BY_ID = {lay.frame_id: (stream, lay) for (_, stream), lay in _LAYOUT.items()}
 _FRAME_CLASSES = {cls.message: cls for cls in (Engage, EngageAck, DriveSync, DriveStatus, Heartbeat,
                                                InfoRequest, DriveInfoPage)}
@@ -548,7 +549,7 @@ class BatchRun:
 
     @property
     def channel(self) -> Channel | None:
-        return {"INJ_DAC": Channel.DAC, "INJ_REF": Channel.REF}.get(self.stream)
+        return _CHANNEL.get(self.stream)
 
     def batches(self) -> list[PesBatch | InjectionBatch]:
         """The run's frames, one by one."""
@@ -559,7 +560,6 @@ class BatchRun:
     def follows(self, seq: int) -> bool:
         """Whether the run's counters go on from ``seq`` one by one (modulo ``SEQ_MODULO``)."""
         return bool(np.all(self.seqs == (seq + 1 + np.arange(self.seqs.size)) % SEQ_MODULO))
-
 
 
 # -------------------------------------------------------------------------------------- quantisation

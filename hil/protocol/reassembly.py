@@ -8,6 +8,7 @@ ambiguous. The rules and their measured error rates: ``docs/protocol.md``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Generic, TypeVar
 
 from hil.core import ParameterError
@@ -58,14 +59,14 @@ class Reassembler(Generic[B]):
             self.unplaced, self.placed, self.behind = len(self.chain), out[-1][1], None
         return out
 
-    def feed_in_order(self, seqs: list[int], last: B) -> bool:
-        """A run of batches with counters ``seqs`` (``last`` its last batch), placed at once if each follows
-        the one before it from the last placed, nothing waiting: the state :meth:`feed` leaves after each of
-        them. False: nothing done (feed them one by one)."""
-        if self.last is None or self.unplaced or self.chain or self.doubt or self.behind is not None or any(
-                q != (self.last + 1 + i) % SEQ_MODULO for i, q in enumerate(seqs)):
+    def feed_in_order(self, follows: Callable[[int], bool], last: B) -> bool:
+        """A run of batches (``follows(seq)``: whether its counters go on from ``seq`` one by one; ``last``
+        its last batch), placed at once if it follows the last placed, nothing waiting: the state
+        :meth:`feed` leaves after each of them. False: nothing done (feed them one by one)."""
+        if (self.last is None or self.unplaced or self.chain or self.doubt or self.behind is not None
+                or not follows(self.last)):
             return False
-        self.last, self.placed = seqs[-1], last
+        self.last, self.placed = last.seq, last
         return True
 
     def _feed(self, f: B) -> list[tuple[int, B]]:

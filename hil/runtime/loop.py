@@ -228,9 +228,9 @@ class CompensatorLoop:
     def _place_run(self, run: codec.BatchRun) -> list[tuple[int, np.ndarray]]:
         """A run of PES batches: at once where each follows the one before it in order (what placing them one
         by one gives then), else one by one."""
-        seqs, n = run.seqs.tolist(), run.seqs.size
+        n = run.seqs.size
         if self.pes_next < self.pes_received or not self.pes_order.feed_in_order(
-                seqs, codec.PesBatch(seqs[-1], run.counts[-1])):
+                run.follows, codec.PesBatch(int(run.seqs[-1]), run.counts[-1])):
             return [got for f in run.batches() for got in self._place(f)]
         k = self.pes_next
         self.pes_next = self.pes_received = k + n * self.batch
