@@ -44,6 +44,8 @@ from .repetitive_filters import InternalModel, PlantFilter, RepetitiveFilter
 
 ADAPT = ("none", "lms", "qrrls")
 ROTATION_Q0 = (0.1, 0.8, 0.1)  # q0 of eq. (33) for the rotation period (default q)
+#: samples per unit of the margin guard's admission (a unit costs 50-100 us: 3-6 us per sample while one runs)
+GUARD_UNIT_SAMPLES = 16
 _NO_UPPER = np.zeros((1, 1))
 #: (scale of the auto learning gains, Hann half-span of the rotation period's q or None: ROTATION_Q0),
 #: tried in turn until the design's margins meet the floor (ours; untuned-a's commissioned model passes
@@ -178,7 +180,7 @@ class ArcCompensator(Compensator):
         if int(margin_check_revolutions) != margin_check_revolutions or margin_check_revolutions < 1:
             raise ParameterError("margin_check_revolutions", margin_check_revolutions, "integer >= 1")
         self._check_every = int(margin_check_revolutions)
-        self._revolution_samples = 0
+        self._revolution_samples = self._unit_samples = 0
         self._since_check = 0
         self._design_within_margins(plant, periods, gammas, q, cancel_radius, learning_gain, weights,
                                     margin_models, checked_floor(margin_floor))
@@ -467,25 +469,26 @@ class ArcCompensator(Compensator):
 
     def _adapted(self, samples: int) -> None:
         """After ``samples`` updated samples: apply the filter's estimate (bounded after each chunk's update), or
-        (guarded) admit it over revolutions.
+        (guarded) admit it over the next samples.
 
-        Guarded, one unit of an admission (:meth:`~.margins.MarginGuard.step`, about 1 ms) runs per
-        revolution: one starts every ``margin_check_revolutions`` (or when the last one ends).
+        Guarded, one unit of an admission (:meth:`~.margins.MarginGuard.step`, 50-100 us) runs per
+        ``GUARD_UNIT_SAMPLES`` samples: one starts every ``margin_check_revolutions`` (or when the last one ends).
         """
         if self.guard is None:
             self.theta = self.filter.weights.copy()  # bounded after each chunk's update
             return
-        self._revolution_samples += samples
-        if self._revolution_samples < self.info.sectors:
-            return
-        self._revolution_samples -= self.info.sectors
-        self._since_check += 1
-        if not self.guard.busy and self._since_check >= self._check_every:
-            self._since_check = 0
-            self.guard.start(self.theta, self.filter.weights.copy())
-        admitted = self.guard.step()
-        if admitted is not None:
-            self.theta = admitted
+        revolutions, self._revolution_samples = divmod(self._revolution_samples + samples, self.info.sectors)
+        self._since_check += revolutions
+        units, self._unit_samples = divmod(self._unit_samples + samples, GUARD_UNIT_SAMPLES)
+        for _ in range(units):
+            if not self.guard.busy:
+                if self._since_check < self._check_every:
+                    return
+                self._since_check = 0
+                self.guard.start(self.theta, self.filter.weights.copy())
+            admitted = self.guard.step()
+            if admitted is not None:
+                self.theta = admitted
 
     # ------------------------------------------------------------------ persistence, telemetry
     def _identity(self) -> dict[str, Any]:

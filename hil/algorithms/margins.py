@@ -6,7 +6,7 @@ and phase margins of their fixed designs against a floor (MGM 1.48 dB, MPM 29.5 
 
 - :class:`LoopFamily`: that loop on a dense grid for several models at once (the fitted one and the
   corners of its measured uncertainty, :func:`uncertainty_corners`), everything but ``Q`` computed once,
-  so the margins of a new ``Q`` cost a few vector operations per model;
+  so the margins of a new ``Q`` cost one compiled pass over the grid per model (:mod:`.margins_core`);
 - :class:`MarginGuard`: the adapted ``Q`` is applied only where the worst margins over the family stay
   above the floor; otherwise the largest step towards it that does (bisection) is applied.
 """
@@ -22,12 +22,14 @@ import numpy as np
 
 from hil.core import ParameterError
 
+from . import margins_core as core
+
 #: paper's margin floor (Pérez-Arancibia et al.): minimum gain margin [dB] and phase margin [deg]
 MARGIN_FLOOR = (1.48, 29.5)
 #: halvings of the step towards a candidate ``Q`` that fails the floor (step resolution 1/8)
 BISECTIONS = 3
-#: grid points of ``Q`` per unit of an admission (about 1 ms each, as one model's margins)
-SLICE = 10000
+#: grid points per unit of an admission (``Q``, or one model's margins, on a slice of the grid: 50-100 us)
+SLICE = 4096
 
 
 @dataclass(frozen=True)
@@ -63,21 +65,16 @@ def frequency_margins(loop: np.ndarray, freq_hz: np.ndarray) -> Margins:
     (What ``control.stability_margins`` gives on an FRD, without its interpolation cost.)
     """
     f = np.asarray(freq_hz, dtype=float)
-    loop = np.asarray(loop, dtype=complex)
-    im, re = loop.imag, loop.real
-    i = np.flatnonzero((np.sign(im[:-1]) != np.sign(im[1:])) & (re[:-1] + re[1:] < 0))
-    s = im[i] / (im[i] - im[i + 1])
-    gains = -20 * np.log10(np.abs(re[i] + s * (re[i + 1] - re[i])))
-    mag = np.abs(loop) - 1.0
-    j = np.flatnonzero(np.sign(mag[:-1]) != np.sign(mag[1:]))
-    t = mag[j] / (mag[j] - mag[j + 1])
-    step = np.angle(loop[j + 1] / loop[j])
-    phases = (np.degrees(np.angle(loop[j]) + t * step) + 360.0) % 360.0 - 180.0
-    k, m = (np.argmin(np.abs(gains)) if gains.size else None), (np.argmin(np.abs(phases)) if phases.size else None)
-    return Margins(float(gains[k]) if k is not None else float("inf"),
-                   float(phases[m]) if m is not None else float("inf"), float(np.min(np.abs(1 + loop))),
-                   float(f[j[m]] + t[m] * (f[j[m] + 1] - f[j[m]])) if m is not None else float("nan"),
-                   float(f[i[k]] + s[k] * (f[i[k] + 1] - f[i[k]])) if k is not None else float("nan"))
+    run = core.new_run()
+    none = np.empty(0, dtype=complex)
+    core.margins_run(np.asarray(loop, dtype=complex), none, none, none, f, 0, f.size, run)
+    return _margins_of(run)
+
+
+def _margins_of(run: np.ndarray) -> Margins:
+    phase = np.nan if run[core.BAD] else run[core.PHASE]  # a non-finite point: the loop is not defined there
+    return Margins(float(run[core.GAIN]), float(phase), float(run[core.STABILITY]), float(run[core.F_UNITY]),
+                   float(run[core.F_180]))
 
 
 class LoopFamily:
@@ -85,7 +82,9 @@ class LoopFamily:
 
     The loop broken at the plant input, ``G (C + z^-L v)``, ``v = -K/(1 - K G_hat)`` with
     ``K = K_o + Q D``; ``G`` and ``C`` from each model (``plant_response``, ``controller_response`` of
-    a frequency in Hz); ``q_taps``: the length of the ``Q`` whose responses it gives.
+    a frequency in Hz); ``q_taps``: the length of the ``Q`` whose responses it gives. In ``Q`` the loop is
+    a Moebius map, ``(a + b Q) / (1 + c Q)``: ``a`` the loop with ``K_o`` alone,
+    ``b = -D (own G_hat + G z^-L) / (R_o D)``, ``c = -D G_hat / (R_o D)`` (``R_o D = 1 - K_o G_hat``).
     """
 
     def __init__(self, design, models: Sequence[Any], freq_hz: np.ndarray | None = None, q_taps: int = 0):
@@ -93,20 +92,23 @@ class LoopFamily:
             raise ParameterError("models", "none", "at least one drive model")
         self.freq_hz = f = margin_grid(design) if freq_hz is None else np.asarray(freq_hz, dtype=float)
         th = design.plant.theta(f)
-        self._basis = np.exp(-1j * np.outer(th, np.arange(int(q_taps))))  # Q's e^-jwi, i < q_taps
-        self._set_design(design)
+        self.q_taps = int(q_taps)
+        self._two_cos, self._e_jw = 2 * np.cos(th), np.exp(-1j * th)  # Q's grid (margins_core.q_series)
         delay = np.exp(-1j * th * design.plant.lookahead)
         self._paths = []  # (the drive's own loop, the factor of v) per model
         for model in models:
             g = model.plant_response(f)
             self._paths.append((g * model.controller_response(f), g * delay))
         self._own: list[Margins] | None = None  # the drive's own loop's margins (no design in them)
+        self._set_design(design)
 
     def _set_design(self, design) -> None:
         th = design.plant.theta(self.freq_hz)
-        self._k_o, self._d = design.k_o(th), design.d(th)
-        self._rd = design.r_o(th) * self._d
-        self._g_hat = design.plant.response(self.freq_hz)
+        k_o, d = design.k_o(th), design.d(th)
+        rd = design.r_o(th) * d
+        g_hat = design.plant.response(self.freq_hz)
+        self._c = -d * g_hat / rd
+        self._ab = [(own - factor * k_o / rd, -d * (own * g_hat + factor) / rd) for own, factor in self._paths]
 
     def for_design(self, design) -> LoopFamily:
         """The same models and grid with another repetitive design of the same plant (the models' loops reused)."""
@@ -122,22 +124,32 @@ class LoopFamily:
     def q_response(self, theta: np.ndarray, rows: slice = slice(None)) -> np.ndarray:
         """``Q(e^jw) = sum_i theta_i e^-jwi`` on the grid (or on ``rows`` of it)."""
         theta = np.asarray(theta, dtype=float)
-        if theta.size != self._basis.shape[1]:
-            raise ParameterError("theta", f"{theta.size} taps", f"{self._basis.shape[1]} (q_taps)")
-        return self._basis[rows] @ theta
+        if theta.size != self.q_taps:
+            raise ParameterError("theta", f"{theta.size} taps", f"{self.q_taps} (q_taps)")
+        two_cos, e_jw = self._two_cos[rows], self._e_jw[rows]
+        out = np.empty(two_cos.size, dtype=complex)
+        core.q_series(theta, two_cos, e_jw, out)
+        return out
 
-    def plug_in(self, q_response: np.ndarray | None = None) -> np.ndarray:
-        """``v = -K/(1 - K G_hat)`` on the grid, ``K = K_o + Q D``."""
-        k, den = self._k_o, self._rd
-        if q_response is not None:
-            qd = np.asarray(q_response) * self._d
-            k, den = k + qd, den - qd * self._g_hat
-        return -k / den
+    def margin_units(self, index: int, q_response: np.ndarray | None) -> Generator[None, None, Margins]:
+        """Margins of model ``index`` with the plug-in of ``Q`` (None: ``Q = 0``), yielding after each
+        :data:`SLICE` points of the grid; returns them."""
+        (a, b), size = self._ab[index], self.freq_hz.size
+        q = np.zeros(size, dtype=complex) if q_response is None else np.asarray(q_response, dtype=complex)
+        run = core.new_run()
+        for first in range(0, size, SLICE):
+            core.margins_run(a, b, self._c, q, self.freq_hz, first, min(first + SLICE, size), run)
+            yield
+        return _margins_of(run)
 
-    def model_margins(self, index: int, v: np.ndarray | None) -> Margins:
-        """Margins of model ``index`` with the plug-in ``v`` (None: the drive's own loop)."""
-        own, factor = self._paths[index]
-        return frequency_margins(own if v is None else own + factor * v, self.freq_hz)
+    def model_margins(self, index: int, q_response: np.ndarray | None = None) -> Margins:
+        """Margins of model ``index`` with the plug-in of ``Q`` (None: ``Q = 0``), at once."""
+        units = self.margin_units(index, q_response)
+        while True:
+            try:
+                next(units)
+            except StopIteration as done:
+                return done.value
 
     def own_loop_meets(self, floor: tuple[float, float]) -> bool:
         """Whether the drive's own loop (no plug-in) meets ``floor`` on every model."""
@@ -147,10 +159,9 @@ class LoopFamily:
         """Margins per model (``plug_in=False``: the drive's own loop, ``v = 0``, computed once)."""
         if not plug_in:
             if self._own is None:
-                self._own = [self.model_margins(i, None) for i in range(self.size)]
+                self._own = [frequency_margins(own, self.freq_hz) for own, _ in self._paths]
             return self._own
-        v = self.plug_in(q_response)
-        return [self.model_margins(i, v) for i in range(self.size)]
+        return [self.model_margins(i, q_response) for i in range(self.size)]
 
 
 def checked_floor(floor: Any) -> tuple[float, float]:
@@ -216,8 +227,9 @@ class MarginGuard:
     ``Q = 0`` (the repetitive design alone) must meet it: otherwise :class:`ParameterError`, with the
     design's margins and the drive's own (without the plug-in) in the message. An admission moves from
     the applied ``theta`` towards a candidate: the whole way if the floor holds there, else the largest
-    step ``2^-BISECTIONS`` apart that holds (none: ``theta`` stays). It runs one margin evaluation per
-    :meth:`step` (:meth:`start` begins one), so a caller can spread its cost over its samples;
+    step ``2^-BISECTIONS`` apart that holds (none: ``theta`` stays). It runs one unit per :meth:`step`
+    (``Q`` or one model's margins on :data:`SLICE` points; :meth:`start` begins one), so a caller can
+    spread its cost over its samples;
     :meth:`admit` runs one to the end. ``design_margins``: those of ``Q = 0``; ``margins``: the
     applied ``Q``'s (:func:`summary`); ``limited``: admissions cut short.
     """
@@ -285,11 +297,10 @@ class MarginGuard:
         q_to = yield from self._q(candidate)
         lo, hi, step = 0.0, 1.0, 1.0
         for _ in range(BISECTIONS + 1):
-            v = self.family.plug_in(q_from + step * (q_to - q_from))
+            q = q_from + step * (q_to - q_from)
             got = []
             for i in range(self.family.size):
-                got.append(self.family.model_margins(i, v))
-                yield
+                got.append((yield from self.family.margin_units(i, q)))
                 if not meets(got[-1], self.floor):
                     break
             if len(got) == self.family.size and meets(got[-1], self.floor):
