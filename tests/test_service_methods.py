@@ -1,19 +1,24 @@
 """MFX-LMS and ARC through the service on a drive process, as an operator drives them: start, hold,
 resume, stop (the model is the emulator's truth here, to keep the run short: commissioning has its own tests)."""
 
+import time
+
 import numpy as np
 import pytest
 
+from hil.algorithms import registry
 from hil.bench.harness import drive_process
 from hil.bench.truth import truth_model
+from hil.runtime.persistence import StateStore
 from hil.runtime.service import running_service
 
 pytestmark = pytest.mark.slow  # a drive process each
 
 
 @pytest.mark.parametrize("method, preset", [("mfxlms", "untuned-a"), ("arc", "perez2008")])
-def test_start_hold_resume_stop_through_the_service(method, preset):
-    with drive_process(preset, seed=1) as (_, url), running_service(url, model=truth_model(preset)) as svc:
+def test_start_hold_resume_stop_load_through_the_service(method, preset, tmp_path, monkeypatch):
+    with drive_process(preset, seed=1) as (_, url), \
+            running_service(url, model=truth_model(preset), store=StateStore(tmp_path)) as svc:
         n = svc.info.sectors
         sent = []
         svc.loop.on_injection = lambda k, ch, v: sent.append(v.copy())
@@ -46,7 +51,20 @@ def test_start_hold_resume_stop_through_the_service(method, preset):
         rev = svc.status.revolution
         svc.run(seconds=60, until=lambda s: s.status.revolution >= rev + 2)
         assert svc.state == "stopped"
+        stopped_at = len(sent)
+        saved = comp.snapshot()  # stop saved it
+        # load: the saved state on a compensator designed again, off the loop as for start: a design slower than
+        # the drive's watchdog (1 s; ARC's took 2 s once) must not stall the link
+        build = registry.build
+        monkeypatch.setattr(registry, "build", lambda *a, **k: (time.sleep(1.5), build(*a, **k))[1])
+        reply = svc.request("load")
+        assert reply["ok"] and reply["method"] == method, reply
+        svc.run(seconds=60, until=lambda s: s.state == "adapting" and s.loop.ramp.settled)
+        loaded = svc.loop.compensator
+        assert loaded is not comp and type(loaded) is type(comp)
+        if method == "arc":  # the applied Q is the saved one (it adapts on from there)
+            assert np.allclose(loaded.snapshot()["theta"], saved["theta"], atol=0.05 * np.linalg.norm(saved["theta"]))
         faults = list(svc.faults)
     assert not faults, faults  # no link fault on the way (a slow design at start once read as a dead drive)
-    x = np.concatenate(sent)
-    assert np.any(x != 0) and np.all(x[-n:] == 0)  # it injected, and is ramped out to zero
+    x = np.concatenate(sent[:stopped_at])
+    assert np.any(x != 0) and np.all(x[-n:] == 0)  # it injected, and was ramped out to zero by the stop

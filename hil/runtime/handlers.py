@@ -71,22 +71,36 @@ class CommandHandler:
         if self.service.commissioning is not None:
             raise CommandError("state", "not commissioning (stop it first)", f"cannot {verb} while commissioning")
 
-    def start(self, params: dict, built: Future | None = None) -> dict:
+    def design_request(self, verb: str, params: dict) -> tuple[str, dict]:
+        """The method and parameters whose design a ``start`` or ``load`` needs (:meth:`Service._design`, off the
+        loop); :class:`ParameterError`, :class:`CommandError` or :class:`StateError` where the verb is refused."""
+        if verb == "start":
+            method, _, rest = self.start_params(params)
+            return method, rest
+        method, _ = self._stored()
         svc = self.service
-        self._not_commissioning("start")
-        method, restore, params = self.start_params(params)
-        design = built or svc._design(method, params)
+        return method, svc.status.params if method == svc.status.method else {}
+
+    def _designed(self, method: str, params: dict, design: Future) -> Any:
+        """The compensator ``design`` built (served meanwhile when called outside the loop), or ParameterError."""
+        svc = self.service
         with contextlib.suppress(TimeoutError):
             design.exception(timeout=QUICK_DESIGN_S)  # bad parameters are refused at once, nothing served
         if not design.done() and not svc._serving:  # a caller outside run(): the link is served meanwhile
             svc.run(until=lambda s: design.done())
         try:
-            comp = design.result()  # nothing changed yet
+            return design.result()  # nothing changed yet
         except ParameterError:
             raise
         except Exception as exc:  # noqa: BLE001 - a value the method's checks did not foresee
             raise ParameterError("params", params, f"valid parameters of {method} ({type(exc).__name__}: {exc})") \
                 from exc
+
+    def start(self, params: dict, built: Future | None = None) -> dict:
+        svc = self.service
+        self._not_commissioning("start")
+        method, restore, params = self.start_params(params)
+        comp = self._designed(method, params, built or svc._design(method, params))
         restored = False
         if restore and svc.store is not None:
             try:
@@ -161,14 +175,21 @@ class CommandHandler:
             raise CommandError("save", "a service started with --state-dir", "no state directory configured")
         return {"saved": svc._save()}
 
-    def load(self, params: dict) -> dict:
+    def _stored(self) -> tuple[str, dict]:
+        """The method and state saved for this drive (the running method's, if one runs), or the reason not."""
         svc = self.service
         self._not_commissioning("load")
         if svc.store is None:
             raise CommandError("load", "a service started with --state-dir", "no state directory configured")
-        method, state = svc.store.load(svc.drive_key, svc.info, svc.status.method)
-        comp = registry.build(method, svc.info, svc.loop.lookahead, svc.status.params
-                              if method == svc.status.method else {}, svc.model)
+        return svc.store.load(svc.drive_key, svc.info, svc.status.method)
+
+    def load(self, params: dict, built: Future | None = None) -> dict:
+        """The saved state, on a compensator designed as ``start`` designs it (off the loop), ramped in."""
+        svc = self.service
+        method, state = self._stored()
+        own = svc.status.params if method == svc.status.method else {}
+        comp = self._designed(method, own, built or svc._design(method, own))
         comp.restore(state)
-        svc.ramp_to(Transition(comp, svc._running_state(comp), method))
+        svc.start(comp, method)
+        svc.status.params = own
         return {"method": method}

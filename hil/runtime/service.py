@@ -29,13 +29,14 @@ from hil.algorithms import registry
 from hil.algorithms.base import Compensator, Replay, ZeroInjection
 from hil.algorithms.commissioning import Commissioning, CommissioningError
 from hil.algorithms.stats import RevolutionAccumulator, harmonic_amplitudes, three_sigma_pct
+from hil.commands.protocol import CommandError
 from hil.core import SCHEMA_VERSION, Channel, ParameterError
 from hil.model.drive_model import DriveModelFile, ModelFileError
 from hil.protocol.link import Link
 
 from .handlers import CommandHandler
 from .loop import CompensatorLoop, LinkFault
-from .persistence import Autosaver, StateStore
+from .persistence import Autosaver, StateError, StateStore
 from .safety import SafetyLimits
 from .states import RUNNING, FaultPolicy, Guard, ServiceStatus, Transition
 from .supervisor import Supervisor
@@ -434,16 +435,16 @@ class Service:
         if self.commands is not None:
             for pending in self.commands.pending():
                 cmd = pending.command
-                if cmd.verb == "start" and self.commissioning is None:
-                    with contextlib.suppress(ParameterError):  # else refused at once, below
-                        method, _, params = CommandHandler.start_params(cmd.params)
+                if cmd.verb in ("start", "load") and self.commissioning is None:
+                    with contextlib.suppress(ParameterError, CommandError, StateError):  # else refused at once, below
+                        method, params = self.handler.design_request(cmd.verb, dict(cmd.params or {}))
                         self._designing.append((pending, self._design(method, params)))
                         continue
                 pending.reply(self.request(cmd.verb, cmd.params))
             for waiting in [w for w in self._designing if w[1].done()]:  # answered once designed
                 self._designing.remove(waiting)
                 pending, design = waiting
-                pending.reply(self.request("start", pending.command.params, built=design))
+                pending.reply(self.request(pending.command.verb, pending.command.params, built=design))
         return self._advance() or self._stop_now
 
     def run(self, seconds: float | None = None, until=None) -> None:
