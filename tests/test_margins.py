@@ -102,11 +102,10 @@ def test_every_admission_unit_covers_at_most_a_slice_and_the_result_is_the_whole
     family = LoopFamily(design, [model, model], q_taps=65)
     guard = MarginGuard(family, (1.48, 29.5))
     points: list[int] = []
-    q_series, margins_run = margins_core.q_series, margins_core.margins_run
+    q_series, margins_run, blend = margins_core.q_series, margins_core.margins_run, margins_core.blend
     monkeypatch.setattr(margins_core, "q_series", lambda t, c, e, out: (points.append(c.size), q_series(t, c, e, out)))
-    monkeypatch.setattr(margins_core, "margins_run",
-                        lambda a, b, c, q, f, first, stop, run: (points.append(stop - first),
-                                                                margins_run(a, b, c, q, f, first, stop, run)))
+    monkeypatch.setattr(margins_core, "margins_run", lambda *a: (points.append(a[-2] - a[-3]), margins_run(*a)))
+    monkeypatch.setattr(margins_core, "blend", lambda *a: (points.append(a[-2] - a[-3]), blend(*a)))
     candidate = 0.05 * np.random.default_rng(8).standard_normal(65)  # breaks the floor: bisected
     guard.start(np.zeros(65), candidate)
     units, admitted = 0, None

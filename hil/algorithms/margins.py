@@ -67,7 +67,7 @@ def frequency_margins(loop: np.ndarray, freq_hz: np.ndarray) -> Margins:
     f = np.asarray(freq_hz, dtype=float)
     run = core.new_run()
     none = np.empty(0, dtype=complex)
-    core.margins_run(np.asarray(loop, dtype=complex), none, none, none, f, 0, f.size, run)
+    core.margins_run(np.asarray(loop, dtype=complex), none, none, none, none, 0.0, f, 0, f.size, run)
     return _margins_of(run)
 
 
@@ -131,14 +131,18 @@ class LoopFamily:
         core.q_series(theta, two_cos, e_jw, out)
         return out
 
-    def margin_units(self, index: int, q_response: np.ndarray | None) -> Generator[None, None, Margins]:
-        """Margins of model ``index`` with the plug-in of ``Q`` (None: ``Q = 0``), yielding after each
-        :data:`SLICE` points of the grid; returns them."""
+    def margin_units(self, index: int, q_from: np.ndarray | None, q_to: np.ndarray | None = None,
+                     step: float = 0.0) -> Generator[None, None, Margins]:
+        """Margins of model ``index`` with the plug-in of ``Q`` (None: ``Q = 0``), ``Q`` the point ``step`` of the
+        way from ``q_from`` to ``q_to`` (default: ``q_from``), yielding after each :data:`SLICE` points of the
+        grid; returns them."""
         (a, b), size = self._ab[index], self.freq_hz.size
-        q = np.zeros(size, dtype=complex) if q_response is None else np.asarray(q_response, dtype=complex)
+        q_from = np.zeros(size, dtype=complex) if q_from is None else np.asarray(q_from, dtype=complex)
+        q_to = q_from if q_to is None else np.asarray(q_to, dtype=complex)
         run = core.new_run()
         for first in range(0, size, SLICE):
-            core.margins_run(a, b, self._c, q, self.freq_hz, first, min(first + SLICE, size), run)
+            core.margins_run(a, b, self._c, q_from, q_to, float(step), self.freq_hz, first,
+                             min(first + SLICE, size), run)
             yield
         return _margins_of(run)
 
@@ -282,12 +286,18 @@ class MarginGuard:
         return out
 
     def _q(self, theta: np.ndarray):
-        size = self.family.freq_hz.size
-        parts = []
-        for first in range(0, size, SLICE):
-            parts.append(self.family.q_response(theta, slice(first, first + SLICE)))
+        out = np.empty(self.family.freq_hz.size, dtype=complex)
+        for first in range(0, out.size, SLICE):
+            out[first:first + SLICE] = self.family.q_response(theta, slice(first, first + SLICE))
             yield
-        return np.concatenate(parts)
+        return out
+
+    def _blend(self, q_from: np.ndarray, q_to: np.ndarray, step: float):
+        out = np.empty_like(q_from)
+        for first in range(0, out.size, SLICE):
+            core.blend(q_from, q_to, step, first, min(first + SLICE, out.size), out)
+            yield
+        return out
 
     def _admission(self, theta: np.ndarray, candidate: np.ndarray):
         if self._theta is not None and np.array_equal(self._theta, theta):
@@ -297,10 +307,9 @@ class MarginGuard:
         q_to = yield from self._q(candidate)
         lo, hi, step = 0.0, 1.0, 1.0
         for _ in range(BISECTIONS + 1):
-            q = q_from + step * (q_to - q_from)
             got = []
             for i in range(self.family.size):
-                got.append((yield from self.family.margin_units(i, q)))
+                got.append((yield from self.family.margin_units(i, q_from, q_to, step)))
                 if not meets(got[-1], self.floor):
                     break
             if len(got) == self.family.size and meets(got[-1], self.floor):
@@ -311,6 +320,6 @@ class MarginGuard:
                 break
             step = (lo + hi) / 2
         self.limited += lo < 1
+        self._q_applied = q_from if lo == 0 else q_to if lo == 1 else (yield from self._blend(q_from, q_to, lo))
         self._theta = theta + lo * (candidate - theta)
-        self._q_applied = q_from + lo * (q_to - q_from)
         return self._theta

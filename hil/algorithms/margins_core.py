@@ -41,6 +41,21 @@ def q_series(theta: np.ndarray, two_cos: np.ndarray, e_jw: np.ndarray, out: np.n
             out[first + i] = t0 + b1[i] * e_jw[first + i] - b2[i]
 
 
+@numba.njit(cache=True)
+def _between(q_from: np.ndarray, q_to: np.ndarray, step: float, i: int) -> tuple[float, float]:
+    """Point ``i`` ``step`` of the way from ``q_from`` to ``q_to``, as (real, imaginary)."""
+    return (q_from[i].real + step * (q_to[i].real - q_from[i].real),
+            q_from[i].imag + step * (q_to[i].imag - q_from[i].imag))
+
+
+@numba.njit(cache=True)
+def blend(q_from: np.ndarray, q_to: np.ndarray, step: float, first: int, stop: int, out: np.ndarray) -> None:
+    """``out[first:stop]``: ``step`` of the way from ``q_from`` to ``q_to`` (the ``Q`` :func:`margins_run` takes)."""
+    for i in range(first, stop):
+        re, im = _between(q_from, q_to, step, i)
+        out[i] = complex(re, im)
+
+
 #: a running margin evaluation (:func:`margins_run`): the margins so far; the last point's Re, Im, |L| - 1;
 #: whether a non-finite point was seen
 GAIN, PHASE, STABILITY, F_UNITY, F_180, RE, IM, MAG, BAD = range(9)
@@ -60,22 +75,23 @@ def _sign(x: float) -> float:
 
 
 @numba.njit(cache=True)
-def margins_run(a: np.ndarray, b: np.ndarray, c: np.ndarray, q: np.ndarray, freq_hz: np.ndarray, first: int,
-                stop: int, run: np.ndarray) -> None:
-    """Points ``first..stop-1`` of the loop ``L = (a + b Q) / (1 + c Q)`` (``q`` empty: ``L = a``) into ``run``.
+def margins_run(a: np.ndarray, b: np.ndarray, c: np.ndarray, q_from: np.ndarray, q_to: np.ndarray, step: float,
+                freq_hz: np.ndarray, first: int, stop: int, run: np.ndarray) -> None:
+    """Points ``first..stop-1`` of the loop ``L = (a + b Q) / (1 + c Q)`` into ``run``, ``Q`` the point
+    ``step`` of the way from ``q_from`` to ``q_to`` (both empty: ``L = a``).
 
     A crossing between neighbours: ``Im L`` changes sign with ``Re L`` negative (gain margin
     ``-20 log10 |Re L|``), ``|L| - 1`` changes sign (phase margin ``180 + angle L``, wrapped to +-180),
     each interpolated linearly; the one closest to 0 dB (0 deg) counts, the first of equals. Runs over
     consecutive ranges give the margins of their union (the last point is carried).
     """
-    plugged = q.size > 0
+    plugged = q_from.size > 0
     gain, phase, stability = run[GAIN], run[PHASE], run[STABILITY]
     f_unity, f_180 = run[F_UNITY], run[F_180]
     pr, pi, pm = run[RE], run[IM], run[MAG]
     for i in range(first, stop):
         if plugged:  # in reals: numba's complex division branches (Smith's), this one vectorises
-            qr, qi = q[i].real, q[i].imag
+            qr, qi = _between(q_from, q_to, step, i)
             dr = 1.0 + c[i].real * qr - c[i].imag * qi
             di = c[i].real * qi + c[i].imag * qr
             nr = a[i].real + b[i].real * qr - b[i].imag * qi
@@ -103,3 +119,15 @@ def margins_run(a: np.ndarray, b: np.ndarray, c: np.ndarray, q: np.ndarray, freq
         pr, pi, pm = re, im, mag
     run[GAIN], run[PHASE], run[STABILITY], run[F_UNITY], run[F_180] = gain, phase, stability, f_unity, f_180
     run[RE], run[IM], run[MAG] = pr, pi, pm
+
+
+def _compile() -> None:
+    """Each kernel compiled (or loaded from numba's cache) at import, never on an admission's first unit in a
+    real-time loop (loading q_series there took 6 ms)."""
+    one = np.ones(1, dtype=complex)
+    q_series(np.ones(2), np.ones(1), one, one.copy())
+    blend(one, one, 0.5, 0, 1, one.copy())
+    margins_run(one, one, one, one, one, 0.5, np.ones(1), 0, 1, new_run())
+
+
+_compile()

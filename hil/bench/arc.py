@@ -34,7 +34,7 @@ from hil.core import ParameterError
 from hil.runtime.loop import LinkFault
 
 from . import add_model_args, print_result, progress
-from .harness import drive_process, lockstep_run, realtime_extra
+from .harness import drive_process, lockstep_run, on_time_fraction, realtime_extra
 from .product import bench_model, oracle_comparison
 from .truth import truth_model
 
@@ -133,7 +133,7 @@ def _realtime(preset: str, make, seconds: float, lookahead: int, seed: int, rt_p
     split = {k: v for k, v in counters.items() if k.endswith("_us_per_sample") or k.startswith("turnaround_us")}
     return {"lookahead_samples": loop.lookahead, "seconds": seconds, "scheduling": sched, "busy_poll": busy_poll,
             "samples": served,
-            "on_time_fraction": round(1 - late / max(served, 1), 6), "late_samples": late,
+            "on_time_fraction": on_time_fraction(late, served), "late_samples": late,
             "lost": counters["pes_lost"] + counters.get("drive_lost", 0),
             **({k: round(v, 4) for k, v in pes_stats(np.array(rows)[-min(200, len(rows) // 2):]).items()
                 if k in ("pes_3sigma_pct", "max_abs_pes_pct")} if len(rows) > 1 else {"pes_3sigma_pct": None}),

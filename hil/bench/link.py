@@ -20,7 +20,7 @@ from hil.runtime.loop import CompensatorLoop, LinkFault
 from hil.runtime.priority import raise_priority, restore_priority
 
 from . import print_result, progress
-from .harness import cpu_seconds, drive_process, realtime_extra
+from .harness import cpu_seconds, drive_process, on_time_fraction, realtime_extra
 
 #: look-ahead of the lockstep run: deeper pipelining between the two processes, same numbers
 LOCKSTEP_REVOLUTIONS = 5
@@ -95,7 +95,7 @@ def bench_link(preset: str = "graham2006", seconds: float = 60.0, revolutions: i
         "lockstep_lost": lock["pes_lost"] + lock.get("drive_lost", 0),
         "lockstep_fault": lock["fault"],
         "realtime_seconds": round(rt["wall_s"], 1),
-        "realtime_on_time_fraction": round(1 - late / max(rt["computed_samples"], 1), 6),
+        "realtime_on_time_fraction": on_time_fraction(late, rt["computed_samples"]),
         "realtime_late_samples": late,
         "realtime_lost": rt["pes_lost"] + rt.get("drive_lost", 0),
         "realtime_fault": rt["fault"],
