@@ -48,13 +48,13 @@ def realtime_extra(rt_priority: int = 0, busy_poll: bool = False) -> tuple[str, 
     return (("--rt-priority", str(rt_priority)) if rt_priority else ()) + (("--busy-poll",) if busy_poll else ())
 
 
-@contextmanager
 def on_time_fraction(late: int, served: int) -> float:
     """The drive's on-time share of the samples we served: its late count can run a batch or two past ours
     (batches it computed before our first answer arrived, all late), so a run all late reads 0, not below."""
     return round(1 - late / max(served, late, 1), 6)
 
 
+@contextmanager
 def drive_process(preset: str = "graham2006", mode: str = "lockstep", seed: int = 0, port: int = 0,
                   extra: tuple[str, ...] = (), seconds: float = 3600.0,
                   ready_timeout: float = READY_TIMEOUT_S) -> Iterator[tuple[subprocess.Popen, str]]:
