@@ -475,9 +475,9 @@ def _counted(step, calls: list):
 def test_margin_guard_runs_one_unit_per_sixteen_samples_whatever_the_block(model, info, short, monkeypatch):
     """An admission's units are spread over the samples (GUARD_UNIT_SAMPLES), not run per block or per revolution:
     a real-time loop's 5-sample block carries at most one (50-100 us), a 160-sample lockstep block ten."""
-    from hil.algorithms import arc as arc_module
+    from hil.algorithms.arc import GUARD_UNIT_SAMPLES as UNIT
 
-    assert arc_module.GUARD_UNIT_SAMPLES == 16
+    assert UNIT == 16
     pes = 0.02 * np.random.default_rng(11).standard_normal(4680)  # open loop: the guard's schedule only
     for block in (5, 160):
         comp = ArcCompensator(info, 5, short, periods=PERIODS, adapt="qrrls", n_q=64, shaping=None,
@@ -489,11 +489,11 @@ def test_margin_guard_runs_one_unit_per_sixteen_samples_whatever_the_block(model
             before = len(steps)
             comp.process(k, pes[k:k + block])
             per_call.append(len(steps) - before)
-        assert max(per_call) == -(-block // 16), block  # ceil: 1 per 5-sample block, 10 per 160
+        assert max(per_call) == -(-block // UNIT), block  # ceil: 1 per 5-sample block, 10 per 160
         # every unit from the block in which the first revolution ends (the first admission starts there, each
         # next one as the last ends: margin_check_revolutions=1 has passed by then): 288 of 292, and 292
-        end = -(-PERIODS[0] // block) * block
-        assert len(steps) == pes.size // 16 - (end - block) // 16, block
+        end = -(-info.sectors // block) * block
+        assert len(steps) == pes.size // UNIT - (end - block) // UNIT, block
 
 
 def test_margin_guard_keeps_the_floor_while_q_adapts(model, info, short):

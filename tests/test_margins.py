@@ -97,16 +97,49 @@ def test_a_non_finite_loop_has_no_phase_margin():
     assert np.isnan(frequency_margins(loop, f).phase_deg)  # fails any floor: an undefined loop is not admitted
 
 
-def test_every_admission_unit_covers_at_most_a_slice_and_the_result_is_the_whole_admission(design, model,
-                                                                                            monkeypatch):
+def test_degenerate_points_give_nan_not_an_exception():
+    f = np.linspace(1.0, 5.0, 5)
+    loop = np.array([0.5 + 0.1j, 0.0, 2 - 0.1j, -3 + 0.2j, -0.5 - 0.1j])  # |L| crosses 1 from L = 0 exactly
+    m = frequency_margins(loop, f)  # numpy's crossing rules give NaN (the angle of L / 0)
+    assert np.isnan(m.phase_deg) and np.isnan(m.gain_db)
+    run = margins_core.new_run()  # a run that starts past the grid's first point has no last point to compare
+    none = np.empty(0, dtype=complex)
+    margins_core.margins_run(loop, none, none, none, none, 0.0, f, 2, 5, run)
+    assert run[margins_core.SEEN] == 1 and np.isfinite(run[margins_core.GAIN])  # the crossing between 3 and 4
+
+
+def numpy_admission(design, models, candidate: np.ndarray, floor) -> tuple[float, int]:
+    """The guard's rule from Q = 0 (docs/arc.md), in numpy: the largest step towards ``candidate`` of
+    1, 1/2, 3/4, ... (bisection, BISECTIONS halvings) at which every model's margins exceed ``floor``;
+    (that step, the model evaluations it took: each stops at the first model that fails)."""
+    f = margin_grid(design)
+    q_to = np.exp(-1j * np.outer(design.plant.theta(f), np.arange(candidate.size))) @ candidate
+    lo, hi, step, evaluations = 0.0, 1.0, 1.0, 0
+    for _ in range(margins.BISECTIONS + 1):
+        ok = True
+        for model in models:
+            evaluations += 1
+            g, p, *_ = numpy_margins(plugged_loop(design, model, f, step * q_to), f)
+            if not (abs(g) > floor[0] and abs(p) > floor[1]):
+                ok = False
+                break
+        lo, hi = (step, hi) if ok else (lo, step)
+        if lo == hi:
+            break
+        step = (lo + hi) / 2
+    return lo, evaluations
+
+
+def test_admission_in_units_of_a_slice_equals_the_rule_in_numpy(design, model, monkeypatch):
     family = LoopFamily(design, [model, model], q_taps=65)
-    guard = MarginGuard(family, (1.48, 29.5))
+    floor = (1.48, 29.5)
+    guard = MarginGuard(family, floor)
     points: list[int] = []
     q_series, margins_run, blend = margins_core.q_series, margins_core.margins_run, margins_core.blend
     monkeypatch.setattr(margins_core, "q_series", lambda t, c, e, out: (points.append(c.size), q_series(t, c, e, out)))
     monkeypatch.setattr(margins_core, "margins_run", lambda *a: (points.append(a[-2] - a[-3]), margins_run(*a)))
     monkeypatch.setattr(margins_core, "blend", lambda *a: (points.append(a[-2] - a[-3]), blend(*a)))
-    candidate = 0.05 * np.random.default_rng(8).standard_normal(65)  # breaks the floor: bisected
+    candidate = 1e-4 * np.random.default_rng(8).standard_normal(65)  # breaks the floor: bisected (to 3/8 here)
     guard.start(np.zeros(65), candidate)
     units, admitted = 0, None
     while admitted is None:
@@ -114,8 +147,10 @@ def test_every_admission_unit_covers_at_most_a_slice_and_the_result_is_the_whole
         admitted = guard.step()
         units += 1
         assert sum(points[before:]) <= margins.SLICE  # one slice of the grid per unit
-    assert units > family.freq_hz.size // margins.SLICE  # spread: more units than one full pass
-    monkeypatch.undo()
-    again = MarginGuard(family, (1.48, 29.5)).admit(np.zeros(65), candidate)
-    np.testing.assert_array_equal(admitted, again)
-    assert np.linalg.norm(admitted) < np.linalg.norm(candidate)  # cut short by the floor
+    lo, evaluations = numpy_admission(design, [model, model], candidate, floor)
+    assert 0 < lo < 1 and guard.limited == 1  # cut short, not refused outright
+    np.testing.assert_allclose(admitted, lo * candidate, rtol=1e-12)
+    # Q from, Q to, each model evaluation, the applied Q's blend: a pass over the grid each, in slices; and the
+    # step that returns the result
+    passes = 2 + evaluations + 1
+    assert units == passes * -(-family.freq_hz.size // margins.SLICE) + 1

@@ -367,7 +367,7 @@ class ArcCompensator(Compensator):
             if self.filter is not None:
                 self.filter.weights[:] = shrunk
             self.theta = shrunk
-            if self.guard is not None:  # checked over the next revolutions, one unit each, as any admission
+            if self.guard is not None:  # checked over the next samples, one unit per 16, as any admission
                 self.guard.start(np.zeros_like(shrunk), shrunk)
 
     # ------------------------------------------------------------------ loop

@@ -72,9 +72,19 @@ def frequency_margins(loop: np.ndarray, freq_hz: np.ndarray) -> Margins:
 
 
 def _margins_of(run: np.ndarray) -> Margins:
-    phase = np.nan if run[core.BAD] else run[core.PHASE]  # a non-finite point: the loop is not defined there
-    return Margins(float(run[core.GAIN]), float(phase), float(run[core.STABILITY]), float(run[core.F_UNITY]),
-                   float(run[core.F_180]))
+    if run[core.BAD]:  # a non-finite point: the loop is not defined there (no margin meets a floor)
+        return Margins(np.nan, np.nan, np.nan, np.nan, np.nan)
+    return Margins(float(run[core.GAIN]), float(run[core.PHASE]), float(run[core.STABILITY]),
+                   float(run[core.F_UNITY]), float(run[core.F_180]))
+
+
+def _drain(units: Generator[None, None, Any]) -> Any:
+    """Run a generator of units to its end: its value."""
+    while True:
+        try:
+            next(units)
+        except StopIteration as done:
+            return done.value
 
 
 class LoopFamily:
@@ -148,12 +158,7 @@ class LoopFamily:
 
     def model_margins(self, index: int, q_response: np.ndarray | None = None) -> Margins:
         """Margins of model ``index`` with the plug-in of ``Q`` (None: ``Q = 0``), at once."""
-        units = self.margin_units(index, q_response)
-        while True:
-            try:
-                next(units)
-            except StopIteration as done:
-                return done.value
+        return _drain(self.margin_units(index, q_response))
 
     def own_loop_meets(self, floor: tuple[float, float]) -> bool:
         """Whether the drive's own loop (no plug-in) meets ``floor`` on every model."""
@@ -305,7 +310,7 @@ class MarginGuard:
         else:
             q_from = yield from self._q(theta)
         q_to = yield from self._q(candidate)
-        lo, hi, step = 0.0, 1.0, 1.0
+        lo, hi, step, margins = 0.0, 1.0, 1.0, self.margins
         for _ in range(BISECTIONS + 1):
             got = []
             for i in range(self.family.size):
@@ -313,13 +318,14 @@ class MarginGuard:
                 if not meets(got[-1], self.floor):
                     break
             if len(got) == self.family.size and meets(got[-1], self.floor):
-                lo, self.margins = step, summary(got)
+                lo, margins = step, summary(got)
             else:
                 hi = step
             if lo == hi:
                 break
             step = (lo + hi) / 2
-        self.limited += lo < 1
-        self._q_applied = q_from if lo == 0 else q_to if lo == 1 else (yield from self._blend(q_from, q_to, lo))
-        self._theta = theta + lo * (candidate - theta)
+        q_applied = q_from if lo == 0 else q_to if lo == 1 else (yield from self._blend(q_from, q_to, lo))
+        # all at once, after the last unit: an admission dropped by start() leaves the applied Q's bookkeeping
+        self._q_applied, self.margins, self.limited = q_applied, margins, self.limited + (lo < 1)
+        self._theta = candidate.copy() if lo == 1 else theta + lo * (candidate - theta)
         return self._theta

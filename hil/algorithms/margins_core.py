@@ -57,13 +57,13 @@ def blend(q_from: np.ndarray, q_to: np.ndarray, step: float, first: int, stop: i
 
 
 #: a running margin evaluation (:func:`margins_run`): the margins so far; the last point's Re, Im, |L| - 1;
-#: whether a non-finite point was seen
-GAIN, PHASE, STABILITY, F_UNITY, F_180, RE, IM, MAG, BAD = range(9)
+#: whether a non-finite point was seen; whether any point was
+GAIN, PHASE, STABILITY, F_UNITY, F_180, RE, IM, MAG, BAD, SEEN = range(10)
 
 
 def new_run() -> np.ndarray:
     """The state of a margin evaluation before its first grid point."""
-    run = np.zeros(9)
+    run = np.zeros(10)
     run[[GAIN, PHASE, STABILITY]] = np.inf
     run[[F_UNITY, F_180]] = np.nan
     return run
@@ -74,7 +74,7 @@ def _sign(x: float) -> float:
     return 1.0 if x > 0 else (-1.0 if x < 0 else (0.0 if x == 0 else np.nan))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")  # a division by zero gives inf or NaN (judged below), never raises
 def margins_run(a: np.ndarray, b: np.ndarray, c: np.ndarray, q_from: np.ndarray, q_to: np.ndarray, step: float,
                 freq_hz: np.ndarray, first: int, stop: int, run: np.ndarray) -> None:
     """Points ``first..stop-1`` of the loop ``L = (a + b Q) / (1 + c Q)`` into ``run``, ``Q`` the point
@@ -89,8 +89,9 @@ def margins_run(a: np.ndarray, b: np.ndarray, c: np.ndarray, q_from: np.ndarray,
     gain, phase, stability = run[GAIN], run[PHASE], run[STABILITY]
     f_unity, f_180 = run[F_UNITY], run[F_180]
     pr, pi, pm = run[RE], run[IM], run[MAG]
+    seen = run[SEEN] > 0
     for i in range(first, stop):
-        if plugged:  # in reals: numba's complex division branches (Smith's), this one vectorises
+        if plugged:  # in reals: numba's complex division takes Smith's branches per point
             qr, qi = _between(q_from, q_to, step, i)
             dr = 1.0 + c[i].real * qr - c[i].imag * qi
             di = c[i].real * qi + c[i].imag * qr
@@ -104,7 +105,7 @@ def margins_run(a: np.ndarray, b: np.ndarray, c: np.ndarray, q_from: np.ndarray,
             run[BAD] = 1.0
         stability = min(stability, np.sqrt((1.0 + re) * (1.0 + re) + im * im))
         mag = np.sqrt(re * re + im * im) - 1.0
-        if i > 0:
+        if seen:
             if _sign(pi) != _sign(im) and pr + re < 0:
                 s = pi / (pi - im)
                 g = -20.0 * np.log10(abs(pr + s * (re - pr)))
@@ -112,13 +113,15 @@ def margins_run(a: np.ndarray, b: np.ndarray, c: np.ndarray, q_from: np.ndarray,
                     gain, f_180 = g, freq_hz[i - 1] + s * (freq_hz[i] - freq_hz[i - 1])
             if _sign(pm) != _sign(mag):
                 t = pm / (pm - mag)
-                last = complex(pr, pi)
-                p = ((np.angle(last) + t * np.angle(complex(re, im) / last)) * _DEGREES + 360.0) % 360.0 - 180.0
+                if pr == 0.0 and pi == 0.0:  # L = 0 exactly: its angle is not defined (numpy's ratio gave NaN)
+                    run[BAD] = 1.0
+                turn = np.arctan2(pr * im - pi * re, pr * re + pi * im)  # angle(L / L_last), no division
+                p = ((np.arctan2(pi, pr) + t * turn) * _DEGREES + 360.0) % 360.0 - 180.0
                 if abs(p) < abs(phase):
                     phase, f_unity = p, freq_hz[i - 1] + t * (freq_hz[i] - freq_hz[i - 1])
-        pr, pi, pm = re, im, mag
+        pr, pi, pm, seen = re, im, mag, True
     run[GAIN], run[PHASE], run[STABILITY], run[F_UNITY], run[F_180] = gain, phase, stability, f_unity, f_180
-    run[RE], run[IM], run[MAG] = pr, pi, pm
+    run[RE], run[IM], run[MAG], run[SEEN] = pr, pi, pm, 1.0 if seen else 0.0
 
 
 def _compile() -> None:

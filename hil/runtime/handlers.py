@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 from concurrent.futures import Future
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from hil.algorithms import registry
@@ -28,16 +29,27 @@ COMMISSION_PARAMS = ("pes_3sigma_ratio", "pes_abs_max_track", "seconds", "baseli
 QUICK_DESIGN_S = 0.2
 
 
+@dataclass(frozen=True)
+class Designed:
+    """A ``start`` or ``load`` whose compensator is being designed off the loop (``future``: the compensator,
+    the saved state restored on it when ``restored``)."""
+
+    method: str
+    params: dict
+    restored: bool
+    future: Future
+
+
 class CommandHandler:
     """The verbs of :data:`~hil.commands.protocol.VERBS`, one method each, on ``service``."""
 
     def __init__(self, service: Service):
         self.service = service
 
-    def handle(self, verb: str, params: dict[str, Any] | None = None, built: Future | None = None) -> dict[str, Any]:
+    def handle(self, verb: str, params: dict[str, Any] | None = None, built: Designed | None = None) -> dict[str, Any]:
         """Apply one command; always a reply (``ok``, ``state``, ``error``); a refused one changes nothing.
 
-        ``built``: for ``start``, its design already under way (:meth:`_design`)."""
+        ``built``: for ``start`` and ``load``, the design :meth:`design_request` began."""
         svc = self.service
         handler = getattr(self, verb, None) if verb in VERBS else None
         if handler is None:
@@ -71,19 +83,26 @@ class CommandHandler:
         if self.service.commissioning is not None:
             raise CommandError("state", "not commissioning (stop it first)", f"cannot {verb} while commissioning")
 
-    def design_request(self, verb: str, params: dict) -> tuple[str, dict]:
-        """The method and parameters whose design a ``start`` or ``load`` needs (:meth:`Service._design`, off the
-        loop); :class:`ParameterError`, :class:`CommandError` or :class:`StateError` where the verb is refused."""
+    def design_request(self, verb: str, params: dict) -> Designed:
+        """The design a ``start`` or ``load`` needs, begun off the loop (:meth:`Service._design`: built, and given
+        the saved state it restores there too); :class:`ParameterError`, :class:`CommandError`,
+        :class:`StateError` or :class:`OSError` where the verb is refused (nothing begun)."""
+        svc = self.service
+        self._not_commissioning(verb)
         if verb == "start":
-            method, _, rest = self.start_params(params)
-            return method, rest
-        method, _ = self._stored()
-        svc = self.service
-        return method, svc.status.params if method == svc.status.method else {}
+            method, restore, params = self.start_params(params)
+            state = None
+            if restore and svc.store is not None:
+                with contextlib.suppress(StateError):
+                    _, state = svc.store.load(svc.drive_key, svc.info, method)
+        else:
+            method, state = self._stored()
+            params = svc.status.params if method == svc.status.method else {}
+        return Designed(method, params, state is not None, svc._design(method, params, state))
 
-    def _designed(self, method: str, params: dict, design: Future) -> Any:
-        """The compensator ``design`` built (served meanwhile when called outside the loop), or ParameterError."""
-        svc = self.service
+    def _designed(self, built: Designed) -> Any:
+        """The compensator of ``built`` (the link served meanwhile when called outside the loop), or ParameterError."""
+        svc, design = self.service, built.future
         with contextlib.suppress(TimeoutError):
             design.exception(timeout=QUICK_DESIGN_S)  # bad parameters are refused at once, nothing served
         if not design.done() and not svc._serving:  # a caller outside run(): the link is served meanwhile
@@ -93,25 +112,21 @@ class CommandHandler:
         except ParameterError:
             raise
         except Exception as exc:  # noqa: BLE001 - a value the method's checks did not foresee
-            raise ParameterError("params", params, f"valid parameters of {method} ({type(exc).__name__}: {exc})") \
-                from exc
+            raise ParameterError("params", built.params, f"valid parameters of {built.method} "
+                                 f"({type(exc).__name__}: {exc})") from exc
 
-    def start(self, params: dict, built: Future | None = None) -> dict:
+    def start(self, params: dict, built: Designed | None = None) -> dict:
+        built = built or self.design_request("start", params)
+        self._take("start", built)
+        return {"method": built.method, "restored": built.restored}
+
+    def _take(self, verb: str, built: Designed) -> None:
+        """Ramp the current injection out and the compensator of ``built`` in."""
         svc = self.service
-        self._not_commissioning("start")
-        method, restore, params = self.start_params(params)
-        comp = self._designed(method, params, built or svc._design(method, params))
-        restored = False
-        if restore and svc.store is not None:
-            try:
-                _, state = svc.store.load(svc.drive_key, svc.info, method)
-                comp.restore(state)
-                restored = True
-            except StateError:
-                pass
-        svc.start(comp, method)
-        svc.status.params = params
-        return {"method": method, "restored": restored}
+        self._not_commissioning(verb)  # again: a commissioning may have begun while it was designed
+        comp = self._designed(built)
+        svc.start(comp, built.method)
+        svc.status.params = built.params
 
     def commission(self, params: dict) -> dict:
         svc = self.service
@@ -178,18 +193,12 @@ class CommandHandler:
     def _stored(self) -> tuple[str, dict]:
         """The method and state saved for this drive (the running method's, if one runs), or the reason not."""
         svc = self.service
-        self._not_commissioning("load")
         if svc.store is None:
             raise CommandError("load", "a service started with --state-dir", "no state directory configured")
         return svc.store.load(svc.drive_key, svc.info, svc.status.method)
 
-    def load(self, params: dict, built: Future | None = None) -> dict:
-        """The saved state, on a compensator designed as ``start`` designs it (off the loop), ramped in."""
-        svc = self.service
-        method, state = self._stored()
-        own = svc.status.params if method == svc.status.method else {}
-        comp = self._designed(method, own, built or svc._design(method, own))
-        comp.restore(state)
-        svc.start(comp, method)
-        svc.status.params = own
-        return {"method": method}
+    def load(self, params: dict, built: Designed | None = None) -> dict:
+        """The saved state on a compensator designed as ``start`` designs it, ramped in."""
+        built = built or self.design_request("load", params)
+        self._take("load", built)
+        return {"method": built.method}

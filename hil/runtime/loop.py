@@ -342,7 +342,8 @@ class CompensatorLoop:
             if blocks and now - last_pes > self.stall_s:
                 c.pes_stalls += 1
             t0 = time.perf_counter()
-            c.place_s += t0 - now
+            if frames or placed:  # a busy poll's empty reads are receiving (spinning), not placing
+                c.place_s += t0 - now
             for k, pes in blocks:  # contiguous PES handled as one block: one compensator call
                 last_pes = now
                 if self.compensator is not None and k + pes.size > self.start:

@@ -34,7 +34,7 @@ from hil.core import SCHEMA_VERSION, Channel, ParameterError
 from hil.model.drive_model import DriveModelFile, ModelFileError
 from hil.protocol.link import Link
 
-from .handlers import CommandHandler
+from .handlers import CommandHandler, Designed
 from .loop import CompensatorLoop, LinkFault
 from .persistence import Autosaver, StateError, StateStore
 from .safety import SafetyLimits
@@ -85,7 +85,7 @@ class Service:
         self.loop_args = {"lookahead": lookahead, "limits": limits, "timeout_s": self.policy.timeout_s,
                           "busy_poll": busy_poll}
         self._workers: dict[str, ThreadPoolExecutor] = {}  # off the loop: "design" (methods), "fit" (_off_loop)
-        self._designing: list[tuple[Any, Future]] = []  # start commands answered once their design is done
+        self._designing: list[tuple[Any, Designed]] = []  # start and load commands answered once designed
         self._serving = False  # inside run()
         self.loop = CompensatorLoop(link, **self.loop_args)
         self.info = self.loop.info
@@ -176,10 +176,10 @@ class Service:
         return "learning" if comp.channel is Channel.REF else "adapting"
 
     # ---- commands (the verbs: hil/runtime/handlers.py) ----------------------------------------
-    def request(self, verb: str, params: dict[str, Any] | None = None, built: Future | None = None) -> dict[str, Any]:
+    def request(self, verb: str, params: dict[str, Any] | None = None, built: Designed | None = None) -> dict[str, Any]:
         """Apply one command (:class:`~.handlers.CommandHandler`); always a reply, a refused one changes nothing.
 
-        ``built``: for ``start``, its design already under way (:meth:`_design`)."""
+        ``built``: for ``start`` and ``load``, the design already under way (``CommandHandler.design_request``)."""
         return self.handler.handle(verb, params, built)
 
     def start(self, comp: Compensator, method: str) -> None:
@@ -187,9 +187,10 @@ class Service:
         self.guard = Guard(baseline=self.guard.baseline)
         self.ramp_to(Transition(comp, self._running_state(comp), method))
 
-    def _design(self, method: str, params: dict) -> Future:
-        """:func:`registry.build` on the design thread (:meth:`_off_loop`)."""
-        return self._off_loop("design", registry.build, method, self.info, self.loop.lookahead, params, self.model)
+    def _design(self, method: str, params: dict, state: dict | None = None) -> Future:
+        """:func:`registry.build` on the design thread (:meth:`_off_loop`), then ``state`` restored on it (ARC's
+        restore admits its ``Q`` through the margin guard: milliseconds, off the loop too)."""
+        return self._off_loop("design", _designed, method, self.info, self.loop.lookahead, params, self.model, state)
 
     def _off_loop(self, worker: str, fn: Callable, *args: Any) -> Future:
         """``fn(*args)`` on the thread ``worker``: a design or a fit may take seconds (ARC's margins on the fitted
@@ -435,16 +436,16 @@ class Service:
         if self.commands is not None:
             for pending in self.commands.pending():
                 cmd = pending.command
-                if cmd.verb in ("start", "load") and self.commissioning is None:
-                    with contextlib.suppress(ParameterError, CommandError, StateError):  # else refused at once, below
-                        method, params = self.handler.design_request(cmd.verb, dict(cmd.params or {}))
-                        self._designing.append((pending, self._design(method, params)))
+                if cmd.verb in ("start", "load") and isinstance(cmd.params, dict | None):
+                    # else refused at once, below
+                    with contextlib.suppress(ParameterError, CommandError, StateError, OSError):
+                        self._designing.append((pending, self.handler.design_request(cmd.verb, dict(cmd.params or {}))))
                         continue
                 pending.reply(self.request(cmd.verb, cmd.params))
-            for waiting in [w for w in self._designing if w[1].done()]:  # answered once designed
+            for waiting in [w for w in self._designing if w[1].future.done()]:  # answered once designed
                 self._designing.remove(waiting)
-                pending, design = waiting
-                pending.reply(self.request(pending.command.verb, pending.command.params, built=design))
+                pending, built = waiting
+                pending.reply(self.request(pending.command.verb, pending.command.params, built=built))
         return self._advance() or self._stop_now
 
     def run(self, seconds: float | None = None, until=None) -> None:
@@ -508,6 +509,14 @@ class Service:
             self.publisher.close()
         if self.recorder is not None:
             self.recorder.close()
+
+
+def _designed(method: str, info, lookahead: int, params: dict, model, state: dict | None) -> Compensator:
+    """:func:`registry.build`, then ``state`` restored (the design thread's job)."""
+    comp = registry.build(method, info, lookahead, params, model)
+    if state is not None:
+        comp.restore(state)
+    return comp
 
 
 @contextlib.contextmanager
