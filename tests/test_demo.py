@@ -79,6 +79,26 @@ def test_default_demo_table_every_iteration_over_one_window():
             assert 1 - 1 / m - 0.01 <= ratio <= 1.01, (ratio, r)
 
 
+def test_a_zero_injection_after_a_link_fault_makes_no_iteration_row():
+    """Across a link fault the service injects zero (no table in effect) under the state it resumes: those
+    revolutions belong to no row, and the table's row after it counts its own window only (CI run 28: a row
+    of 3 revolutions stating a window of 9, the zero injection's revolutions counted in it)."""
+    from hil.bench.summary import iteration_table
+
+    def rev(r, state, table, window):
+        return {"revolution": r, "state": state, "table_revolution": table, "window_revolutions": window,
+                "pes_3sigma_pct": 5.0, "window_pes_3sigma_pct": 5.0, "rro_3sigma_pct": 1.0,
+                "nrro_3sigma_pct": 4.9, "max_abs_pes_pct": 9.0}
+
+    history = [rev(0, "idle", None, 1), rev(1, "identifying", 2, 1)]
+    history += [rev(r, "learning", 2, r - 1) for r in range(2, 5)]
+    history += [rev(r, "learning", None, r - 4) for r in range(5, 12)]  # the zero injection, no table
+    history += [rev(r, "learning", 2, r - 11) for r in range(12, 15)]  # the table back, its window anew
+    rows = iteration_table(history, "graham2006", 1)["history"]
+    assert [(r["row"], r["iteration"], r["revolutions"], r["window_revolutions"]) for r in rows] == [
+        ("baseline", None, 1, 1), ("iteration", 0, 7, 3)]
+
+
 def test_iteration_rows_hold_every_revolution_their_table_was_in_effect():
     """A real-time fault ramps the method out and in under another state label while its table stays in
     effect: those revolutions belong to the table's row, whose window (the service's stats since the table

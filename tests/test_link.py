@@ -63,6 +63,26 @@ def test_can_fd_preset_over_the_link_lockstep_40_sample_batches_same_pes():
     assert np.allclose(pes, ref, atol=0.5 * loop.info.pes_lsb_track)
 
 
+@pytest.mark.slow
+def test_injection_in_effect_from_after_the_ramp_and_a_switch(graham):
+    """``in_effect_from``: the service's statistics count a compensator's revolutions only from there."""
+    n = graham.sectors
+    with drive_process("graham2006", seed=5) as (_, url), Link.open(url) as link:
+        loop = CompensatorLoop(link, lookahead=n)
+        blocks = []
+        loop.on_injection = lambda k, channel, values: blocks.append((k, k + values.size))
+        start = loop.engage(ZeroInjection(loop.info, n), ramp_in=True)
+        assert loop.in_effect_from == start + n  # the prime (one look-ahead) went out at gain 0
+        loop.run(lambda k, p: k + p.size >= start + 3 * n, seconds=60)
+        # then the ramp, 1/n a sample for one revolution (n + 1 samples when the sum of n steps rounds below 1):
+        # from the end of the block that reached gain 1
+        ends = [end for sample in (start + 2 * n - 1, start + 2 * n) for first, end in blocks if first <= sample < end]
+        assert loop.in_effect_from in ends, (loop.in_effect_from, blocks[:12])
+        loop.switch(ZeroInjection(loop.info, n))
+        assert loop.in_effect_from == start + loop.sent  # another compensator: from its first sample
+        loop.disengage()
+
+
 class _Square(Compensator):
     """A large square wave on the DAC channel, for the clamp path."""
 

@@ -36,10 +36,11 @@ def iteration_table(history: list[dict], preset: str, seed: int) -> dict:
     """
     rows: list[tuple[str, list[dict]]] = []  # (kind, its revolutions), in order
     for h in history:
-        kind = {"idle": "baseline", "identifying": "identification", "learning": "iteration"}.get(h["state"])
+        # a table in effect makes an iteration row, whatever the label: it lags when one block held several
+        # revolutions, and a real-time fault's ramp out and in keeps the table; none in effect (a zero injection
+        # after a link fault, labelled as the state it resumes) makes none
+        kind = {"idle": "baseline", "identifying": "identification"}.get(h["state"])
         if h.get("table_revolution") is not None:
-            # a table was in effect, whatever the label: it lags when one block held several revolutions, and a
-            # real-time fault's ramp out and in keeps the table (its window counts those revolutions too)
             kind = "iteration"
         if kind is None:
             continue

@@ -104,6 +104,8 @@ class CompensatorLoop:
         self.channel: Channel | None = None
         self.ramp = Ramp(n)
         self.start = 0
+        #: the first sample from which the current compensator's injection goes out whole (its ramp at 1)
+        self.in_effect_from = 0
         self.pes_order: Reassembler[codec.PesBatch] = Reassembler()
         self._passed = 0  # batches placed again at samples already handed on (dropped)
         self.pes_next: int | None = None  # sample index of the next PES batch
@@ -149,6 +151,7 @@ class CompensatorLoop:
         lsb = self.info.dac_lsb if self.channel is Channel.DAC else self.info.ref_lsb_track
         self.output = OutputStage(self.limits_for(self.channel), lsb, self.ramp)
         self.sent = 0
+        self.in_effect_from = start
         self._asked = np.zeros(self.info.sectors)  # the last revolution of injection asked for, by sector
         self._send(compensator.prime(start).values)  # at gain 0 when ramping in: the ramp starts after
         self.ramp.target = 1.0
@@ -160,6 +163,7 @@ class CompensatorLoop:
         if compensator.channel != self.channel or compensator.lookahead != self.lookahead:
             raise ValueError("switch: same channel and look-ahead required (disengage to change channel)")
         self.compensator = compensator
+        self.in_effect_from = self.start + self.sent
 
     def disengage(self) -> None:
         self.compensator = None
@@ -178,12 +182,16 @@ class CompensatorLoop:
             self._asked[p:p + head] = values[:head]
             self._asked[:values.size - head] = values[head:]
         t0 = time.perf_counter()
+        ramp = self.output.ramp
+        whole = ramp.settled and ramp.gain == 1.0
         counts, clamped = injection_counts(values, self.output)
         self.counters.clamped += clamped
         if self.on_injection is not None:
             self.on_injection(self.start + self.sent, self.channel, counts * self.output.lsb)
         frames = codec.injection_frames(self.channel, (self.sent // self.batch) % codec.SEQ_MODULO, counts, self.fd)
         self.sent += counts.size
+        if not whole:
+            self.in_effect_from = self.start + self.sent
         t1 = time.perf_counter()
         self.link.send_raw(frames)
         self.counters.sent_batches += len(frames)

@@ -346,10 +346,11 @@ class Service:
         self.status.revolution = rev
         comp = self.loop.compensator
         table = None if comp is None else comp.table_since(rev * self.info.sectors)
-        # RRO and NRRO over one table's revolutions only: a window across a table change counts the
-        # change as NRRO
+        # RRO and NRRO over one table's revolutions only, and only those it went out whole (not ramped, nor
+        # replaced by a zero injection across a link fault): a window across a change counts it as NRRO
         since = None if table is None else -(-table // self.info.sectors)
-        window = self.acc.stats(since)
+        whole = -(-self.loop.in_effect_from // self.info.sectors)
+        window = self.acc.stats(whole if since is None else max(since, whole))
         one = three_sigma_pct(pes)
         stats = {"revolution": rev, "pes_3sigma_pct": one, "rro_3sigma_pct": window["rro_3sigma_pct"],
                  "nrro_3sigma_pct": window["nrro_3sigma_pct"], "max_abs_pes_pct": window["max_abs_pes_pct"],
