@@ -82,7 +82,8 @@ def test_default_demo_table_every_iteration_over_one_window():
 def test_a_zero_injection_after_a_link_fault_makes_no_iteration_row():
     """Across a link fault the service injects zero (no table in effect) under the state it resumes: those
     revolutions belong to no row, and the table's row after it counts its own window only (CI run 28: a row
-    of 3 revolutions stating a window of 9, the zero injection's revolutions counted in it)."""
+    of 3 revolutions stating a window of 9, the zero injection's revolutions counted in it). The stats rows are
+    made up for the grouping rule; the service's windows themselves: tests/test_link.py (in_effect_from)."""
     from hil.bench.summary import iteration_table
 
     def rev(r, state, table, window):

@@ -328,7 +328,9 @@ def test_snapshot_restore_and_given_response():
     other.restore(state)
     assert np.array_equal(other.z, ilc.z) and np.array_equal(other.theta, ilc.theta)
     assert other.iteration == ilc.iteration and other.phase == ilc.phase
+    assert other.table_since(10**6) is None  # not injected yet: in effect from nowhere
     assert np.array_equal(other.prime(7).values, ilc.z[np.arange(7, 37) % N])
+    assert other.table_since(6) is None and other.table_since(7) == other.table_since(10**6) == 7  # from its first
     fresh = IlcCompensator(drive_info(), LOOKAHEAD)
     fresh.restore(state)  # no identification needed: the response and theta come with the state
     assert fresh.phase == "learning" and fresh.response.to_dict() == EXACT.to_dict()

@@ -72,14 +72,19 @@ def test_injection_in_effect_from_after_the_ramp_and_a_switch(graham):
         blocks = []
         loop.on_injection = lambda k, channel, values: blocks.append((k, k + values.size))
         start = loop.engage(ZeroInjection(loop.info, n), ramp_in=True)
-        assert loop.in_effect_from == start + n  # the prime (one look-ahead) went out at gain 0
+        assert (loop.in_effect_from, loop.in_effect_until) == (start, start)  # the prime went out at gain 0: none
         loop.run(lambda k, p: k + p.size >= start + 3 * n, seconds=60)
         # then the ramp, 1/n a sample for one revolution (n + 1 samples when the sum of n steps rounds below 1):
         # from the end of the block that reached gain 1
         ends = [end for sample in (start + 2 * n - 1, start + 2 * n) for first, end in blocks if first <= sample < end]
         assert loop.in_effect_from in ends, (loop.in_effect_from, blocks[:12])
+        assert loop.in_effect_until is None
+        loop.ramp.target = 0.0  # a ramp out (as for a stop): the stretch ends at its first sample, kept
+        ramped_at, whole_from = start + loop.sent, loop.in_effect_from
+        loop.run(lambda k, p: k + p.size >= start + 4 * n, seconds=60)
+        assert loop.in_effect_until == ramped_at and loop.in_effect_from == whole_from
         loop.switch(ZeroInjection(loop.info, n))
-        assert loop.in_effect_from == start + loop.sent  # another compensator: from its first sample
+        assert (loop.in_effect_from, loop.in_effect_until) == (start + loop.sent, None)  # another: its first sample
         loop.disengage()
 
 

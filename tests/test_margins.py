@@ -139,7 +139,9 @@ def test_admission_in_units_of_a_slice_equals_the_rule_in_numpy(design, model, m
     monkeypatch.setattr(margins_core, "q_series", lambda t, c, e, out: (points.append(c.size), q_series(t, c, e, out)))
     monkeypatch.setattr(margins_core, "margins_run", lambda *a: (points.append(a[-2] - a[-3]), margins_run(*a)))
     monkeypatch.setattr(margins_core, "blend", lambda *a: (points.append(a[-2] - a[-3]), blend(*a)))
-    candidate = 1e-4 * np.random.default_rng(8).standard_normal(65)  # breaks the floor: bisected (to 3/8 here)
+    # Q = 0 leaves 31.1 deg against the floor's 29.5, and a random Q of 1e-4 takes 6 deg off (1e-6: nothing, 6e-4:
+    # the loop unstable): a step to it breaks the floor, one of 3/8 keeps it on this seed
+    candidate = 1e-4 * np.random.default_rng(8).standard_normal(65)
     guard.start(np.zeros(65), candidate)
     units, admitted = 0, None
     while admitted is None:
@@ -148,7 +150,7 @@ def test_admission_in_units_of_a_slice_equals_the_rule_in_numpy(design, model, m
         units += 1
         assert sum(points[before:]) <= margins.SLICE  # one slice of the grid per unit
     lo, evaluations = numpy_admission(design, [model, model], candidate, floor)
-    assert 0 < lo < 1 and guard.limited == 1  # cut short, not refused outright
+    assert lo == 0.375 and guard.limited == 1  # cut short, not refused outright
     np.testing.assert_allclose(admitted, lo * candidate, rtol=1e-12)
     # Q from, Q to, each model evaluation, the applied Q's blend: a pass over the grid each, in slices; and the
     # step that returns the result

@@ -9,6 +9,7 @@ import pytest
 from hil.algorithms import registry
 from hil.bench.harness import drive_process
 from hil.bench.truth import truth_model
+from hil.commands.protocol import Command
 from hil.runtime.persistence import StateStore
 from hil.runtime.service import running_service
 
@@ -68,3 +69,52 @@ def test_start_hold_resume_stop_load_through_the_service(method, preset, tmp_pat
     assert not faults, faults  # no link fault on the way (a slow design at start once read as a dead drive)
     x = np.concatenate(sent[:stopped_at])
     assert np.any(x != 0) and np.all(x[-n:] == 0)  # it injected, and was ramped out to zero by the stop
+
+
+class _Pending:
+    """A command as the service's command server hands it over (hil.commands.server.PendingCommand)."""
+
+    def __init__(self, verb: str, params: dict | None = None):
+        self.command, self.replies = Command(verb, params or {}), []
+
+    def reply(self, reply: dict) -> None:
+        self.replies.append(reply)
+
+
+class _Commands:
+    """Stands in for the command server: hands each queued command over once."""
+
+    def __init__(self):
+        self.queue: list[_Pending] = []
+
+    def pending(self) -> list[_Pending]:
+        out, self.queue = self.queue, []
+        return out
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_start_being_designed_is_superseded_by_a_later_stop_and_refusals_are_answered_at_once(tmp_path,
+                                                                                                  monkeypatch):
+    """Commands apply in the operator's order: a stop that arrives while a start is still being designed refuses
+    that start (before, the start was applied after the stop). A load with nothing saved is refused at once."""
+    build = registry.build
+    monkeypatch.setattr(registry, "build", lambda *a, **k: (time.sleep(1.5), build(*a, **k))[1])
+    commands = _Commands()
+    with drive_process("graham2006", seed=1) as (_, url), \
+            running_service(url, commands=commands, store=StateStore(tmp_path)) as svc:
+        svc.run(seconds=60, until=lambda s: len(s.history) >= 3)
+        start, stop, load = _Pending("start", {"method": "ilc"}), _Pending("stop"), _Pending("load")
+        commands.queue.append(start)
+        rev = svc.status.revolution
+        svc.run(seconds=60, until=lambda s: s.status.revolution >= rev + 1)
+        assert svc._designing and not start.replies  # being designed, the link served meanwhile
+        commands.queue += [stop, load]
+        svc.run(seconds=60, until=lambda s: s.status.revolution >= rev + 3)
+        assert load.replies[0]["ok"] is False and load.replies[0]["error"]["field"] == "state", load.replies
+        assert start.replies[0]["ok"] is False and "superseded by a later stop" in start.replies[0]["error"]["message"]
+        assert stop.replies[0]["ok"] is True and len(start.replies) == len(stop.replies) == 1
+        rev = svc.status.revolution
+        svc.run(seconds=60, until=lambda s: s.status.revolution >= rev + 20)  # the abandoned design has finished
+        assert svc.status.method is None and svc.state == "stopped" and not svc.faults

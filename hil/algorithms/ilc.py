@@ -336,6 +336,7 @@ class IlcCompensator(Compensator):
         self._window: int | None = None  # first sample of the current averaging window
         self._identified: int | None = None  # first sample after the identification's injection
         self._tables: list[int] = []  # first samples of the latest tables taken into use (table_since)
+        self._restored = False  # a restored table, not injected yet
         self._seen = -1  # highest PES sample received
         self._buf = np.full((self.revolutions, n), np.nan)
         self.error_norm = self.rro_3sigma = float("nan")
@@ -379,6 +380,8 @@ class IlcCompensator(Compensator):
         self.response = sub
 
     def _table(self, first: int, n: int) -> Injection:
+        if self._restored:
+            self._tables, self._restored = [first], False
         j = first + np.arange(n)
         values = self.z[j % self.info.sectors]
         if self._z_old is not None:
@@ -493,7 +496,8 @@ class IlcCompensator(Compensator):
                                    np.asarray(state["contraction"], dtype=float),
                                    {int(k): v for k, v in state["modified"].items()})
         self.z, self.iteration, self.gamma, self._learning, self.updates = z, iteration, gamma, learning, updates
-        self._tables = []  # a restored table: from when it takes effect is not known here
+        self._tables = []  # a restored table takes effect from the first sample it is injected on (_table)
+        self._restored = True
 
     def internals(self) -> dict[str, Any]:
         d = self.design

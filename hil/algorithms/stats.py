@@ -175,10 +175,11 @@ class RevolutionAccumulator:
         """The last emitted revolutions, oldest first, shape ``(M, N)`` with ``M <= window``."""
         return np.array([row for _, row in self._window]).reshape(-1, self.sectors)
 
-    def stats(self, since: int | None = None) -> dict[str, float]:
-        """:func:`pes_stats` of :attr:`window`, only its revolutions from ``since`` on when given (the
-        latest one at least), with ``revolutions``: how many it covers. Needs one emitted revolution."""
-        rows = [row for rev, row in self._window if since is None or rev >= since] or [self._window[-1][1]]
+    def stats(self, since: int | None = None, until: int | None = None) -> dict[str, float]:
+        """:func:`pes_stats` of :attr:`window`, only its revolutions from ``since`` on and before ``until`` when
+        given (the latest one at least), with ``revolutions``: how many it covers. Needs one emitted revolution."""
+        rows = [row for rev, row in self._window if (since is None or rev >= since) and (until is None or rev < until)]
+        rows = rows or [self._window[-1][1]]
         return {**pes_stats(np.array(rows)), "revolutions": len(rows)}
 
     def clear(self) -> None:

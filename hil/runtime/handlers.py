@@ -8,7 +8,7 @@ command changes nothing. It runs on the loop's thread, between PES batches.
 from __future__ import annotations
 
 import contextlib
-from concurrent.futures import Future
+from concurrent.futures import CancelledError, Future
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -27,6 +27,10 @@ if TYPE_CHECKING:
 COMMISSION_PARAMS = ("pes_3sigma_ratio", "pes_abs_max_track", "seconds", "baseline_revolutions", "amplitude")
 #: a design not done by then is waited for while the link is served (a refusal of bad parameters is faster)
 QUICK_DESIGN_S = 0.2
+#: what a verb raises to refuse: the reply names the field (:meth:`CommandHandler.refusal`), nothing changed
+REFUSALS = (ParameterError, CommandError, StateError, OSError)
+#: verbs after which a ``start`` or ``load`` still being designed no longer applies (the operator's later word)
+SUPERSEDING = ("start", "load", "stop", "reset", "commission")
 
 
 @dataclass(frozen=True)
@@ -58,15 +62,20 @@ class CommandHandler:
             return make_reply(svc.state, CommandError("params", "one JSON object", f"{type(params).__name__}"))
         try:
             data = handler(dict(params or {}), built) if built is not None else handler(dict(params or {}))
-        except (ParameterError, CommandError) as exc:
-            return make_reply(svc.state, exc)
-        except StateError as exc:
-            return make_reply(svc.state, CommandError("state", "state learned on this drive", str(exc)))
-        except OSError as exc:
-            return make_reply(svc.state, CommandError("state_dir", "a writable state directory", str(exc)))
+        except REFUSALS as exc:
+            return self.refusal(exc)
         if verb in ("start", "stop", "reset", "load"):
             svc.supervisor.resume = None  # the operator's choice, not what ran before a link fault, follows recovery
         return make_reply(svc.state, **(data or {}))
+
+    def refusal(self, exc: Exception) -> dict[str, Any]:
+        """The reply to a command refused with ``exc`` (one of :data:`REFUSALS`)."""
+        state = self.service.state
+        if isinstance(exc, StateError):
+            return make_reply(state, CommandError("state", "state learned on this drive", str(exc)))
+        if isinstance(exc, OSError):
+            return make_reply(state, CommandError("state_dir", "a writable state directory", str(exc)))
+        return make_reply(state, exc)
 
     @staticmethod
     def start_params(params: dict) -> tuple[str, bool, dict]:
@@ -109,6 +118,9 @@ class CommandHandler:
             svc.run(until=lambda s: design.done())
         try:
             return design.result()  # nothing changed yet
+        except CancelledError as exc:
+            raise CommandError("state", "a running service", f"{built.method}'s design was cancelled (closing)") \
+                from exc
         except ParameterError:
             raise
         except Exception as exc:  # noqa: BLE001 - a value the method's checks did not foresee

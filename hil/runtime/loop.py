@@ -104,8 +104,10 @@ class CompensatorLoop:
         self.channel: Channel | None = None
         self.ramp = Ramp(n)
         self.start = 0
-        #: the first sample from which the current compensator's injection goes out whole (its ramp at 1)
+        #: the current compensator's injection goes out whole (its ramp at 1) over samples
+        #: ``[in_effect_from, in_effect_until)`` (``until`` None: on from there; see :meth:`_mark_whole`)
         self.in_effect_from = 0
+        self.in_effect_until: int | None = None
         self.pes_order: Reassembler[codec.PesBatch] = Reassembler()
         self._passed = 0  # batches placed again at samples already handed on (dropped)
         self.pes_next: int | None = None  # sample index of the next PES batch
@@ -151,7 +153,7 @@ class CompensatorLoop:
         lsb = self.info.dac_lsb if self.channel is Channel.DAC else self.info.ref_lsb_track
         self.output = OutputStage(self.limits_for(self.channel), lsb, self.ramp)
         self.sent = 0
-        self.in_effect_from = start
+        self.in_effect_from, self.in_effect_until = start, None
         self._asked = np.zeros(self.info.sectors)  # the last revolution of injection asked for, by sector
         self._send(compensator.prime(start).values)  # at gain 0 when ramping in: the ramp starts after
         self.ramp.target = 1.0
@@ -163,7 +165,17 @@ class CompensatorLoop:
         if compensator.channel != self.channel or compensator.lookahead != self.lookahead:
             raise ValueError("switch: same channel and look-ahead required (disengage to change channel)")
         self.compensator = compensator
-        self.in_effect_from = self.start + self.sent
+        self.in_effect_from, self.in_effect_until = self.start + self.sent, None
+
+    def _mark_whole(self, whole: bool, first: int, end: int, ramp: Ramp) -> None:
+        """After sending ``[first, end)``: a block begun with the ramp off 1 is not whole; it ends the whole
+        stretch (``in_effect_until``), and if the ramp reached 1 in it a new stretch begins at ``end``."""
+        if whole:
+            return
+        if self.in_effect_until is None:
+            self.in_effect_until = first
+        if ramp.settled and ramp.gain == 1.0:
+            self.in_effect_from, self.in_effect_until = end, None
 
     def disengage(self) -> None:
         self.compensator = None
@@ -190,8 +202,7 @@ class CompensatorLoop:
             self.on_injection(self.start + self.sent, self.channel, counts * self.output.lsb)
         frames = codec.injection_frames(self.channel, (self.sent // self.batch) % codec.SEQ_MODULO, counts, self.fd)
         self.sent += counts.size
-        if not whole:
-            self.in_effect_from = self.start + self.sent
+        self._mark_whole(whole, self.start + self.sent - counts.size, self.start + self.sent, ramp)
         t1 = time.perf_counter()
         self.link.send_raw(frames)
         self.counters.sent_batches += len(frames)
@@ -364,6 +375,7 @@ class CompensatorLoop:
                         failed = self.compensator
                         self.method_error = f"{failed.name or type(failed).__name__}: {type(exc).__name__}: {exc}"
                         self.compensator = Replay(self.info, self.lookahead, self.channel, self._asked)
+                        self.in_effect_from, self.in_effect_until = self.start + self.sent, None
                         inj = self.compensator.process(k, pes)
                     c.compute_s += time.perf_counter() - t0
                     missing = inj.first_sample - (self.start + self.sent)

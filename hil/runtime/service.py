@@ -34,9 +34,9 @@ from hil.core import SCHEMA_VERSION, Channel, ParameterError
 from hil.model.drive_model import DriveModelFile, ModelFileError
 from hil.protocol.link import Link
 
-from .handlers import CommandHandler, Designed
+from .handlers import REFUSALS, SUPERSEDING, CommandHandler, Designed
 from .loop import CompensatorLoop, LinkFault
-from .persistence import Autosaver, StateError, StateStore
+from .persistence import Autosaver, StateStore
 from .safety import SafetyLimits
 from .states import RUNNING, FaultPolicy, Guard, ServiceStatus, Transition
 from .supervisor import Supervisor
@@ -349,8 +349,10 @@ class Service:
         # RRO and NRRO over one table's revolutions only, and only those it went out whole (not ramped, nor
         # replaced by a zero injection across a link fault): a window across a change counts it as NRRO
         since = None if table is None else -(-table // self.info.sectors)
-        whole = -(-self.loop.in_effect_from // self.info.sectors)
-        window = self.acc.stats(whole if since is None else max(since, whole))
+        n, loop = self.info.sectors, self.loop
+        whole = -(-loop.in_effect_from // n)  # whole revolutions of it: from the first, to before the last part
+        until = None if loop.in_effect_until is None else loop.in_effect_until // n
+        window = self.acc.stats(whole if since is None else max(since, whole), until)
         one = three_sigma_pct(pes)
         stats = {"revolution": rev, "pes_3sigma_pct": one, "rro_3sigma_pct": window["rro_3sigma_pct"],
                  "nrro_3sigma_pct": window["nrro_3sigma_pct"], "max_abs_pes_pct": window["max_abs_pes_pct"],
@@ -437,11 +439,16 @@ class Service:
         if self.commands is not None:
             for pending in self.commands.pending():
                 cmd = pending.command
-                if cmd.verb in ("start", "load") and isinstance(cmd.params, dict | None):
-                    # else refused at once, below
-                    with contextlib.suppress(ParameterError, CommandError, StateError, OSError):
-                        self._designing.append((pending, self.handler.design_request(cmd.verb, dict(cmd.params or {}))))
-                        continue
+                if cmd.verb in SUPERSEDING:
+                    self._supersede(f"superseded by a later {cmd.verb}")
+                if cmd.verb in ("start", "load") and isinstance(cmd.params, dict | None) and not self._closing:
+                    try:
+                        built = self.handler.design_request(cmd.verb, dict(cmd.params or {}))
+                    except REFUSALS as exc:  # refused at once, from what was raised (not designed again)
+                        pending.reply(self.handler.refusal(exc))
+                    else:
+                        self._designing.append((pending, built))
+                    continue
                 pending.reply(self.request(cmd.verb, cmd.params))
             for waiting in [w for w in self._designing if w[1].future.done()]:  # answered once designed
                 self._designing.remove(waiting)
@@ -485,12 +492,21 @@ class Service:
             self._stop_now = True
         return done or self._stop_now
 
+    def _supersede(self, why: str) -> None:
+        """Refuse every ``start`` or ``load`` still being designed (their designs finish unused)."""
+        for pending, built in self._designing:
+            refused = CommandError("state", "the operator's latest command",
+                                   f"{pending.command.verb} of {built.method} not applied: {why}")
+            pending.reply(self.handler.refusal(refused))
+        self._designing.clear()
+
     def close(self) -> None:
         """Ramp out, save, disengage, flush telemetry and recording (once; a second call does nothing)."""
         if self._closing:
             return
         if self._autosaver is not None:
             self._autosaver.close()
+        self._supersede("the service is closing")
         for worker in self._workers.values():
             worker.shutdown(wait=False, cancel_futures=True)
         self._try_save()
@@ -516,7 +532,12 @@ def _designed(method: str, info, lookahead: int, params: dict, model, state: dic
     """:func:`registry.build`, then ``state`` restored (the design thread's job)."""
     comp = registry.build(method, info, lookahead, params, model)
     if state is not None:
-        comp.restore(state)
+        try:
+            comp.restore(state)
+        except ParameterError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - a saved state the method's checks did not foresee
+            raise ParameterError("state", type(exc).__name__, f"a state {method} saved ({exc})") from exc
     return comp
 
 
