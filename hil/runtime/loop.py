@@ -199,10 +199,10 @@ class CompensatorLoop:
         counts, clamped = injection_counts(values, self.output)
         self.counters.clamped += clamped
         if self.on_injection is not None:
-            self.on_injection(self.start + self.sent, self.channel, counts * self.output.lsb)
+            self.on_injection(first, self.channel, counts * self.output.lsb)
         frames = codec.injection_frames(self.channel, (self.sent // self.batch) % codec.SEQ_MODULO, counts, self.fd)
         self.sent += counts.size
-        self._mark_whole(whole, self.start + self.sent - counts.size, self.start + self.sent, ramp)
+        self._mark_whole(whole, first, first + counts.size, ramp)
         t1 = time.perf_counter()
         self.link.send_raw(frames)
         self.counters.sent_batches += len(frames)

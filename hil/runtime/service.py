@@ -190,7 +190,8 @@ class Service:
     def _design(self, method: str, params: dict, state: dict | None = None) -> Future:
         """:func:`registry.build` on the design thread (:meth:`_off_loop`), then ``state`` restored on it (ARC's
         restore admits its ``Q`` through the margin guard: milliseconds, off the loop too)."""
-        return self._off_loop("design", _designed, method, self.info, self.loop.lookahead, params, self.model, state)
+        return self._off_loop("design", _build_restored, method, self.info, self.loop.lookahead, params, self.model,
+                              state)
 
     def _off_loop(self, worker: str, fn: Callable, *args: Any) -> Future:
         """``fn(*args)`` on the thread ``worker``: a design or a fit may take seconds (ARC's margins on the fitted
@@ -528,7 +529,7 @@ class Service:
             self.recorder.close()
 
 
-def _designed(method: str, info, lookahead: int, params: dict, model, state: dict | None) -> Compensator:
+def _build_restored(method: str, info, lookahead: int, params: dict, model, state: dict | None) -> Compensator:
     """:func:`registry.build`, then ``state`` restored (the design thread's job)."""
     comp = registry.build(method, info, lookahead, params, model)
     if state is not None:
